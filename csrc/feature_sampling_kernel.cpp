@@ -1,0 +1,641 @@
+// CPU kernels of the fused DETR3D feature sampler: forward and hand-written backward, both layouts.
+//
+// Every (b, q, n, p) is projected once; the valid ones become "entries" whose bilinear footprint on each level
+// (a "tap": four offsets and weights) is shared by all channels. Two loop orders use them:
+//  * planes (any strides, the NCHW fast path): a task owns whole (b, c) feature planes and walks each camera's
+//    entries sorted by image row, so a plane is read (and its gradient zeroed and scattered) while in cache;
+//  * channels-last (C stride 1): a task owns whole output rows (b, q) / gradient image rows and moves
+//    contiguous C-vectors with vectorised loops.
+// Every output element has exactly one owning task and every sum runs in a fixed order, so results are
+// bit-identical for any thread count; no atomics. Compiled with -ffp-contract=off so that the arithmetic
+// is the same as the reference chain's (projection, grid_sample's tap weights) operation for operation.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+#include "feature_sampling.h"
+
+namespace detr3d_ops {
+namespace {
+
+// ---------------------------------------------------------------------------------------------------------
+// Vectorised inner loops over channels (runtime-dispatched clones; the build itself stays portable).
+// ---------------------------------------------------------------------------------------------------------
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__SANITIZE_ADDRESS__)
+#define DETR3D_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define DETR3D_CLONES
+#endif
+
+constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
+
+#define DETR3D_DEFINE_CHANNEL_LOOPS(T)                                                                       \
+  /* acc[c] += a * (t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3) */                                          \
+  DETR3D_CLONES void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,    \
+                                     const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, \
+                                     T a, int64_t n) {                                                       \
+    for (int64_t i = 0; i < n; ++i) acc[i] += a * (t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3);      \
+  }                                                                                                          \
+  /* g[c] += (go[c] a) w */                                                                                  \
+  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T a, T w, int64_t n) {            \
+    for (int64_t i = 0; i < n; ++i) g[i] += (go[i] * a) * w;                                                 \
+  }                                                                                                          \
+  /* out = sum_c go[c] (sample, d sample / d ix, d sample / d iy) */                                         \
+  DETR3D_CLONES void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,       \
+                              const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, T xw,  \
+                              T xe, T yn, T ys, int64_t n, T* __restrict out) {                              \
+    T s[kLanes] = {}, dx[kLanes] = {}, dy[kLanes] = {};                                                      \
+    int64_t i = 0;                                                                                           \
+    for (; i + kLanes <= n; i += kLanes) {                                                                   \
+      for (int64_t j = 0; j < kLanes; ++j) {                                                                 \
+        const T g = go[i + j], v00 = t0[i + j], v01 = t1[i + j], v10 = t2[i + j], v11 = t3[i + j];          \
+        s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                             \
+        dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                  \
+        dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                  \
+      }                                                                                                      \
+    }                                                                                                        \
+    for (int64_t j = 0; i < n; ++i, ++j) {                                                                   \
+      const T g = go[i], v00 = t0[i], v01 = t1[i], v10 = t2[i], v11 = t3[i];                                 \
+      s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                               \
+      dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                    \
+      dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                    \
+    }                                                                                                        \
+    T rs = 0, rx = 0, ry = 0;                                                                                \
+    for (int64_t j = 0; j < kLanes; ++j) {                                                                   \
+      rs += s[j];                                                                                            \
+      rx += dx[j];                                                                                           \
+      ry += dy[j];                                                                                           \
+    }                                                                                                        \
+    out[0] = rs;                                                                                             \
+    out[1] = rx;                                                                                             \
+    out[2] = ry;                                                                                             \
+  }
+
+DETR3D_DEFINE_CHANNEL_LOOPS(float)
+DETR3D_DEFINE_CHANNEL_LOOPS(double)
+
+// ---------------------------------------------------------------------------------------------------------
+// Geometry: projection, validity, bilinear taps, attention coefficients, per-camera orderings.
+// ---------------------------------------------------------------------------------------------------------
+struct Level {
+  int64_t H, W;                  // map size
+  int64_t sB, sN, sC, sY, sX;    // element strides of the feature tensor (and of its gradient)
+};
+
+template <typename T>
+struct Entry {  // one valid (b, q, n, p)
+  int64_t b, q, n, p;
+  T x, y, z;      // the metric point
+  T u, v, depth;  // pixel coordinates and depth of its projection
+  T gx, gy;       // grid_sample coordinates in (-1, 1)
+};
+
+template <typename T>
+struct Tap {  // footprint of one entry on one level
+  int64_t offset;   // element offset of tap (y0, x0) in a plane / map (used only for taps inside)
+  int64_t x0, y0;
+  T xw, xe, yn, ys;  // ix - x0, x0 + 1 - ix, iy - y0, y0 + 1 - iy
+  T w[4];            // weights of taps (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)
+  unsigned inside;   // bit k: tap k lies inside the map
+};
+
+template <typename T>
+struct Geometry {
+  std::vector<Entry<T>> entries;        // (b, q, n, p) order
+  std::vector<int64_t> row_start;       // B * Q + 1: entries of output row (b, q)
+  std::vector<T> row_denominator;       // B * Q: masked-average divisor (weights mode: unused)
+  std::vector<Tap<T>> taps;             // E * L
+  std::vector<T> coef;                  // E * L * G: attention weight (masked average: 1)
+  std::vector<int64_t> bucket_start;    // B * N * L + 1
+  std::vector<int64_t> bucket_entries;  // per (b, n, l): entries sorted by (y0, x0, index)
+  bool average = true;
+};
+
+std::vector<Level> describe_levels(const SamplingProblem& pr) {
+  std::vector<Level> levels;
+  for (const at::Tensor& f : pr.feats) {
+    levels.push_back({f.size(3), f.size(4), f.stride(0), f.stride(1), f.stride(2), f.stride(3), f.stride(4)});
+  }
+  return levels;
+}
+
+bool is_channels_last(const SamplingProblem& pr) {
+  if (pr.C < 2) return false;
+  return std::all_of(pr.feats.begin(), pr.feats.end(), [](const at::Tensor& f) { return f.stride(2) == 1; });
+}
+
+template <typename T>
+Tap<T> make_tap(const Entry<T>& e, const Level& lv) {
+  // grid_sample (bilinear, zeros, align_corners=False): ix = ((gx + 1) W - 1) / 2, rounded as PyTorch's
+  // vectorised CPU kernel rounds it (one fused multiply-add), so that both pick the same taps and weights.
+  const T ix = std::fma(e.gx + T(1), static_cast<T>(lv.W) / T(2), T(-0.5));
+  const T iy = std::fma(e.gy + T(1), static_cast<T>(lv.H) / T(2), T(-0.5));
+  const T fx = std::floor(ix), fy = std::floor(iy);
+  Tap<T> t;
+  t.x0 = static_cast<int64_t>(fx);
+  t.y0 = static_cast<int64_t>(fy);
+  t.xw = ix - fx;
+  t.xe = (fx + T(1)) - ix;
+  t.yn = iy - fy;
+  t.ys = (fy + T(1)) - iy;
+  t.w[0] = t.xe * t.ys;
+  t.w[1] = t.xw * t.ys;
+  t.w[2] = t.xe * t.yn;
+  t.w[3] = t.xw * t.yn;
+  const bool x0_in = t.x0 >= 0 && t.x0 < lv.W, x1_in = t.x0 + 1 >= 0 && t.x0 + 1 < lv.W;
+  const bool y0_in = t.y0 >= 0 && t.y0 < lv.H, y1_in = t.y0 + 1 >= 0 && t.y0 + 1 < lv.H;
+  t.inside = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
+             (y1_in && x1_in ? 8u : 0u);
+  t.offset = t.y0 * lv.sY + t.x0 * lv.sX;
+  return t;
+}
+
+template <typename T>
+Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask) {
+  const int64_t B = pr.B, Q = pr.Q, N = pr.N, P = pr.P, L = pr.L, G = pr.G;
+  const T* points = pr.reference_points.data_ptr<T>();
+  const T* matrices = pr.lidar2img.data_ptr<T>();
+  const T eps = static_cast<T>(pr.eps);
+  const T width = static_cast<T>(pr.image_width), height = static_cast<T>(pr.image_height);
+  T lo[3] = {0, 0, 0}, span[3] = {1, 1, 1};
+  if (pr.pc_range) {
+    for (int k = 0; k < 3; ++k) {
+      lo[k] = static_cast<T>((*pr.pc_range)[k]);
+      span[k] = static_cast<T>((*pr.pc_range)[k + 3]) - lo[k];
+    }
+  }
+  Geometry<T> geo;
+  geo.average = !pr.weights.has_value();
+  geo.row_start.assign(B * Q + 1, 0);
+  geo.row_denominator.assign(B * Q, T(1));
+  for (int64_t b = 0; b < B; ++b) {
+    for (int64_t q = 0; q < Q; ++q) {
+      const int64_t row = b * Q + q;
+      geo.row_start[row] = static_cast<int64_t>(geo.entries.size());
+      for (int64_t n = 0; n < N; ++n) {
+        const T* m = matrices + (b * N + n) * 16;
+        bool matrix_ok = true;
+        for (int k = 0; k < 12; ++k) matrix_ok = matrix_ok && std::isfinite(m[k]);
+        for (int64_t p = 0; p < P; ++p) {
+          const T* r = points + (row * P + p) * 3;
+          T x = r[0], y = r[1], z = r[2];
+          if (pr.pc_range) {
+            x = x * span[0] + lo[0];
+            y = y * span[1] + lo[1];
+            z = z * span[2] + lo[2];
+          }
+          bool ok = matrix_ok && std::isfinite(x) && std::isfinite(y) && std::isfinite(z);
+          const T hx = m[0] * x + m[1] * y + m[2] * z + m[3];
+          const T hy = m[4] * x + m[5] * y + m[6] * z + m[7];
+          const T hz = m[8] * x + m[9] * y + m[10] * z + m[11];
+          ok = ok && std::isfinite(hx) && std::isfinite(hy) && std::isfinite(hz) && hz > eps;
+          const T depth = std::max(hz, eps);
+          const T u = hx / depth, v = hy / depth;
+          const T gx = (u / width - T(0.5)) * T(2), gy = (v / height - T(0.5)) * T(2);
+          ok = ok && gx > T(-1) && gx < T(1) && gy > T(-1) && gy < T(1);
+          if (mask != nullptr) mask[(row * N + n) * P + p] = ok;
+          if (ok) geo.entries.push_back({b, q, n, p, x, y, z, u, v, depth, gx, gy});
+        }
+      }
+      const int64_t count = static_cast<int64_t>(geo.entries.size()) - geo.row_start[row];
+      geo.row_denominator[row] = static_cast<T>(std::max<int64_t>(1, count * L));
+    }
+  }
+  geo.row_start[B * Q] = static_cast<int64_t>(geo.entries.size());
+
+  const int64_t E = static_cast<int64_t>(geo.entries.size());
+  geo.taps.resize(E * L);
+  geo.coef.assign(E * L * G, T(1));
+  const T* weights = pr.weights ? pr.weights->data_ptr<T>() : nullptr;
+  for (int64_t e = 0; e < E; ++e) {
+    const Entry<T>& en = geo.entries[e];
+    for (int64_t l = 0; l < L; ++l) geo.taps[e * L + l] = make_tap(en, levels[l]);
+    if (weights != nullptr) {
+      const T* w = weights + (((en.b * Q + en.q) * N + en.n) * P + en.p) * L * G;
+      std::copy(w, w + L * G, geo.coef.begin() + e * L * G);
+    }
+  }
+
+  // Per (b, n, l) buckets sorted by (y0, x0, entry): planes are then walked in memory order, and the
+  // channels-last backward finds the entries touching an image row with two lookups.
+  const int64_t buckets = B * N * L;
+  geo.bucket_start.assign(buckets + 1, 0);
+  for (const Entry<T>& en : geo.entries) {
+    for (int64_t l = 0; l < L; ++l) ++geo.bucket_start[(en.b * N + en.n) * L + l + 1];
+  }
+  for (int64_t k = 0; k < buckets; ++k) geo.bucket_start[k + 1] += geo.bucket_start[k];
+  geo.bucket_entries.resize(E * L);
+  std::vector<int64_t> fill(geo.bucket_start.begin(), geo.bucket_start.end() - 1);
+  for (int64_t e = 0; e < E; ++e) {
+    const Entry<T>& en = geo.entries[e];
+    for (int64_t l = 0; l < L; ++l) geo.bucket_entries[fill[(en.b * N + en.n) * L + l]++] = e;
+  }
+  for (int64_t k = 0; k < buckets; ++k) {
+    const int64_t l = k % L;
+    auto first = geo.bucket_entries.begin() + geo.bucket_start[k];
+    auto last = geo.bucket_entries.begin() + geo.bucket_start[k + 1];
+    std::sort(first, last, [&](int64_t a, int64_t b) {
+      const Tap<T>& ta = geo.taps[a * L + l];
+      const Tap<T>& tb = geo.taps[b * L + l];
+      if (ta.y0 != tb.y0) return ta.y0 < tb.y0;
+      if (ta.x0 != tb.x0) return ta.x0 < tb.x0;
+      return a < b;
+    });
+  }
+  return geo;
+}
+
+template <typename T>
+std::vector<const T*> level_data(const SamplingProblem& pr) {
+  std::vector<const T*> out;
+  for (const at::Tensor& f : pr.feats) out.push_back(f.data_ptr<T>());
+  return out;
+}
+
+// Bilinear sample of one plane at one tap, exactly as grid_sample sums it (taps outside are skipped).
+template <typename T>
+inline T sample_plane(const T* plane, const Tap<T>& t, int64_t sX, int64_t sY) {
+  const int64_t o = t.offset;
+  if (t.inside == 15u) return plane[o] * t.w[0] + plane[o + sX] * t.w[1] + plane[o + sY] * t.w[2] + plane[o + sY + sX] * t.w[3];
+  T s = T(0);
+  if (t.inside & 1u) s += plane[o] * t.w[0];
+  if (t.inside & 2u) s += plane[o + sX] * t.w[1];
+  if (t.inside & 4u) s += plane[o + sY] * t.w[2];
+  if (t.inside & 8u) s += plane[o + sY + sX] * t.w[3];
+  return s;
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Forward
+// ---------------------------------------------------------------------------------------------------------
+template <typename T>
+void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
+                    T* out_bcq) {
+  const int64_t N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const std::vector<const T*> data = level_data<T>(pr);
+  at::parallel_for(0, pr.B * C, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t b = task / C, c = task % C, g = c / group;
+      T* acc = out_bcq + task * Q;
+      std::fill(acc, acc + Q, T(0));
+      for (int64_t n = 0; n < N; ++n) {
+        for (int64_t l = 0; l < L; ++l) {
+          const Level& lv = levels[l];
+          const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
+          const int64_t bucket = (b * N + n) * L + l;
+          for (int64_t k = geo.bucket_start[bucket]; k < geo.bucket_start[bucket + 1]; ++k) {
+            const int64_t e = geo.bucket_entries[k];
+            acc[geo.entries[e].q] += geo.coef[(e * L + l) * G + g] * sample_plane(plane, geo.taps[e * L + l], lv.sX, lv.sY);
+          }
+        }
+      }
+      if (geo.average) {
+        for (int64_t q = 0; q < Q; ++q) acc[q] /= geo.row_denominator[b * Q + q];
+      }
+    }
+  });
+}
+
+// Pointers to the four taps' C-vectors of one entry on one level; taps outside point at zeros.
+template <typename T>
+struct TapVectors {
+  const T* t[4];
+};
+
+template <typename T>
+inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Level& lv, const T* zeros) {
+  const int64_t o[4] = {tap.offset, tap.offset + lv.sX, tap.offset + lv.sY, tap.offset + lv.sY + lv.sX};
+  TapVectors<T> v;
+  for (int k = 0; k < 4; ++k) v.t[k] = (tap.inside >> k) & 1u ? map + o[k] : zeros;
+  return v;
+}
+
+template <typename T>
+void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
+                           T* out) {
+  const int64_t N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const std::vector<const T*> data = level_data<T>(pr);
+  at::parallel_for(0, pr.B * pr.Q, 1, [&](int64_t begin, int64_t end) {
+    const std::vector<T> zeros(C, T(0));
+    for (int64_t row = begin; row < end; ++row) {
+      T* acc = out + row * C;
+      std::fill(acc, acc + C, T(0));
+      for (int64_t e = geo.row_start[row]; e < geo.row_start[row + 1]; ++e) {
+        const Entry<T>& en = geo.entries[e];
+        for (int64_t l = 0; l < L; ++l) {
+          const Level& lv = levels[l];
+          const Tap<T>& tap = geo.taps[e * L + l];
+          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, tap, lv, zeros.data());
+          for (int64_t g = 0; g < G; ++g) {
+            const int64_t c0 = g * group;
+            accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, tap.w[0], tap.w[1],
+                            tap.w[2], tap.w[3], geo.coef[(e * L + l) * G + g], group);
+          }
+        }
+      }
+      if (geo.average) {
+        const T d = geo.row_denominator[row];
+        for (int64_t c = 0; c < C; ++c) acc[c] /= d;
+      }
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Backward
+// ---------------------------------------------------------------------------------------------------------
+
+// Per (entry, level, group): sum over the group's channels of grad_out * (sample, d/d ix, d/d iy).
+template <typename T>
+using TapSums = std::vector<T>;  // E * L * G * 3
+
+// The largest divisor of `group` that is at most 16: channel chunks never straddle a weight group.
+int64_t chunk_size(int64_t group) {
+  for (int64_t s = std::min<int64_t>(16, group); s > 1; --s) {
+    if (group % s == 0) return s;
+  }
+  return 1;
+}
+
+inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,
+                              int64_t vector) {
+  // Zero an H x W grid of `vector`-long contiguous runs at strides (sY, sX) elements.
+  char* p = static_cast<char*>(base);
+  if (sX == vector && sY == W * vector) {
+    std::memset(p, 0, static_cast<size_t>(H * W * vector * elem));
+    return;
+  }
+  for (int64_t y = 0; y < H; ++y) {
+    for (int64_t x = 0; x < W; ++x) std::memset(p + (y * sY + x * sX) * elem, 0, static_cast<size_t>(vector * elem));
+  }
+}
+
+template <typename T>
+void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
+                     const T* go_bcq, const std::vector<T*>& grad_feats, TapSums<T>* sums) {
+  const int64_t B = pr.B, N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const int64_t E = static_cast<int64_t>(geo.entries.size());
+  const int64_t cs = chunk_size(group), chunks = C / cs;
+  const bool want_feats = !grad_feats.empty(), want_sums = sums != nullptr;
+  const std::vector<const T*> data = level_data<T>(pr);
+  std::vector<T> partial(want_sums ? chunks * E * L * 3 : 0, T(0));  // (chunk, entry, level, 3)
+  at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t b = task / chunks, chunk = task % chunks, g = chunk * cs / group;
+      T* part = want_sums ? partial.data() + chunk * E * L * 3 : nullptr;
+      for (int64_t c = chunk * cs; c < (chunk + 1) * cs; ++c) {
+        const T* go = go_bcq + (b * C + c) * Q;
+        for (int64_t n = 0; n < N; ++n) {
+          for (int64_t l = 0; l < L; ++l) {
+            const Level& lv = levels[l];
+            const int64_t base = b * lv.sB + n * lv.sN + c * lv.sC;
+            const T* plane = data[l] + base;
+            T* gplane = want_feats ? grad_feats[l] + base : nullptr;
+            if (want_feats) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
+            const int64_t bucket = (b * N + n) * L + l;
+            for (int64_t k = geo.bucket_start[bucket]; k < geo.bucket_start[bucket + 1]; ++k) {
+              const int64_t e = geo.bucket_entries[k];
+              const Tap<T>& t = geo.taps[e * L + l];
+              const T gq = go[geo.entries[e].q];
+              const int64_t o[4] = {t.offset, t.offset + lv.sX, t.offset + lv.sY, t.offset + lv.sY + lv.sX};
+              if (want_sums) {
+                T v[4];
+                for (int j = 0; j < 4; ++j) v[j] = (t.inside >> j) & 1u ? plane[o[j]] : T(0);
+                T* acc = part + (e * L + l) * 3;
+                acc[0] += gq * (v[0] * t.w[0] + v[1] * t.w[1] + v[2] * t.w[2] + v[3] * t.w[3]);
+                acc[1] += gq * ((v[1] - v[0]) * t.ys + (v[3] - v[2]) * t.yn);
+                acc[2] += gq * ((v[2] - v[0]) * t.xe + (v[3] - v[1]) * t.xw);
+              }
+              if (want_feats) {
+                const T gv = gq * geo.coef[(e * L + l) * G + g];
+                for (int j = 0; j < 4; ++j) {
+                  if ((t.inside >> j) & 1u) gplane[o[j]] += gv * t.w[j];
+                }
+              }
+            }
+          }
+        }
+      }
+    }
+  });
+  if (!want_sums) return;
+  // Reduce the chunks of each group in chunk order (fixed, independent of the thread count).
+  const int64_t per_group = group / cs;
+  at::parallel_for(0, E, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      for (int64_t l = 0; l < L; ++l) {
+        for (int64_t g = 0; g < G; ++g) {
+          T r[3] = {0, 0, 0};
+          for (int64_t chunk = g * per_group; chunk < (g + 1) * per_group; ++chunk) {
+            const T* src = partial.data() + ((chunk * E + e) * L + l) * 3;
+            for (int j = 0; j < 3; ++j) r[j] += src[j];
+          }
+          std::copy(r, r + 3, sums->begin() + ((e * L + l) * G + g) * 3);
+        }
+      }
+    }
+  });
+}
+
+template <typename T>
+void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
+                                 const Geometry<T>& geo, const T* go_bqc, TapSums<T>& sums) {
+  const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const std::vector<const T*> data = level_data<T>(pr);
+  at::parallel_for(0, pr.B * pr.Q, 1, [&](int64_t begin, int64_t end) {
+    const std::vector<T> zeros(C, T(0));
+    for (int64_t row = begin; row < end; ++row) {
+      const T* go = go_bqc + row * C;
+      for (int64_t e = geo.row_start[row]; e < geo.row_start[row + 1]; ++e) {
+        const Entry<T>& en = geo.entries[e];
+        for (int64_t l = 0; l < L; ++l) {
+          const Level& lv = levels[l];
+          const Tap<T>& t = geo.taps[e * L + l];
+          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, t, lv, zeros.data());
+          for (int64_t g = 0; g < G; ++g) {
+            const int64_t c0 = g * group;
+            tap_dots(go + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, t.w[0], t.w[1], t.w[2], t.w[3],
+                     t.xw, t.xe, t.yn, t.ys, group, sums.data() + ((e * L + l) * G + g) * 3);
+          }
+        }
+      }
+    }
+  });
+}
+
+template <typename T>
+void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
+                                  const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats) {
+  const int64_t B = pr.B, N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  // Tasks are image rows (b, n, l, y); row_first[l][(b * N + n) * (H_l + 2) + j] is the first position in
+  // the bucket whose y0 + 1 >= j, so the entries touching row y are [row_first[y], row_first[y + 2]).
+  std::vector<int64_t> task_start(L + 1, 0);
+  std::vector<std::vector<int64_t>> row_first(L);
+  for (int64_t l = 0; l < L; ++l) {
+    const int64_t H = levels[l].H;
+    task_start[l + 1] = task_start[l] + B * N * H;
+    row_first[l].resize(B * N * (H + 2));
+    for (int64_t bn = 0; bn < B * N; ++bn) {
+      const int64_t bucket = bn * L + l;
+      int64_t k = geo.bucket_start[bucket];
+      for (int64_t j = 0; j < H + 2; ++j) {
+        while (k < geo.bucket_start[bucket + 1] && geo.taps[geo.bucket_entries[k] * L + l].y0 + 1 < j) ++k;
+        row_first[l][bn * (H + 2) + j] = k;
+      }
+    }
+  }
+  at::parallel_for(0, task_start[L], 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> go_scaled(C);
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t l = std::upper_bound(task_start.begin(), task_start.end(), task) - task_start.begin() - 1;
+      const Level& lv = levels[l];
+      const int64_t local = task - task_start[l], bn = local / lv.H, y = local % lv.H;
+      const int64_t b = bn / N, n = bn % N;
+      T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
+      zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
+      const int64_t bucket = bn * L + l;
+      const int64_t* first = row_first[l].data() + bn * (lv.H + 2);
+      for (int64_t k = first[y]; k < first[y + 2]; ++k) {
+        const int64_t e = geo.bucket_entries[k];
+        const Tap<T>& t = geo.taps[e * L + l];
+        const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
+        (void)bucket;
+        const T* go = go_bqc + (b * Q + geo.entries[e].q) * C;
+        for (int j = top; j < top + 2; ++j) {
+          if (!((t.inside >> j) & 1u)) continue;
+          T* pix = grow + (t.x0 + (j - top)) * lv.sX;
+          for (int64_t g = 0; g < G; ++g) {
+            const int64_t c0 = g * group;
+            scatter_tap(pix + c0, go + c0, geo.coef[(e * L + l) * G + g], t.w[j], group);
+          }
+        }
+      }
+    }
+  });
+}
+
+// Chain rule from the per-tap sums to points, matrices and weights; one pass in entry order.
+template <typename T>
+void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Level>& levels,
+                               const Geometry<T>& geo, const TapSums<T>& sums, const GradientRequest& req,
+                               SamplingGradients& out) {
+  const int64_t Q = pr.Q, N = pr.N, P = pr.P, L = pr.L, G = pr.G;
+  const T* matrices = pr.lidar2img.data_ptr<T>();
+  T* d_points = req.reference_points ? out.reference_points.data_ptr<T>() : nullptr;
+  T* d_matrices = req.lidar2img ? out.lidar2img.data_ptr<T>() : nullptr;
+  T* d_weights = req.weights ? out.weights.data_ptr<T>() : nullptr;
+  T span[3] = {1, 1, 1};
+  if (pr.pc_range) {
+    for (int k = 0; k < 3; ++k)
+      span[k] = static_cast<T>((*pr.pc_range)[k + 3]) - static_cast<T>((*pr.pc_range)[k]);
+  }
+  const T width = static_cast<T>(pr.image_width), height = static_cast<T>(pr.image_height);
+  for (int64_t e = 0; e < static_cast<int64_t>(geo.entries.size()); ++e) {
+    const Entry<T>& en = geo.entries[e];
+    T d_gx = 0, d_gy = 0;
+    for (int64_t l = 0; l < L; ++l) {
+      T d_ix = 0, d_iy = 0;
+      for (int64_t g = 0; g < G; ++g) {
+        const T* s = sums.data() + ((e * L + l) * G + g) * 3;
+        const T a = geo.coef[(e * L + l) * G + g];
+        d_ix += a * s[1];
+        d_iy += a * s[2];
+        if (d_weights != nullptr) d_weights[((((en.b * Q + en.q) * N + en.n) * P + en.p) * L + l) * G + g] = s[0];
+      }
+      d_gx += d_ix * (static_cast<T>(levels[l].W) / T(2));
+      d_gy += d_iy * (static_cast<T>(levels[l].H) / T(2));
+    }
+    const T du = d_gx * T(2) / width, dv = d_gy * T(2) / height;
+    const T dhx = du / en.depth, dhy = dv / en.depth, dhz = -(du * en.u + dv * en.v) / en.depth;
+    if (d_matrices != nullptr) {
+      T* dm = d_matrices + (en.b * N + en.n) * 16;
+      const T homog[4] = {en.x, en.y, en.z, T(1)};
+      for (int j = 0; j < 4; ++j) {
+        dm[j] += dhx * homog[j];
+        dm[4 + j] += dhy * homog[j];
+        dm[8 + j] += dhz * homog[j];
+      }
+    }
+    if (d_points != nullptr) {
+      const T* m = matrices + (en.b * N + en.n) * 16;
+      T* dp = d_points + ((en.b * Q + en.q) * P + en.p) * 3;
+      for (int j = 0; j < 3; ++j) dp[j] += (m[j] * dhx + m[4 + j] * dhy + m[8 + j] * dhz) * span[j];
+    }
+  }
+}
+
+template <typename T>
+SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& grad_out,
+                                 const GradientRequest& req) {
+  const std::vector<Level> levels = describe_levels(pr);
+  const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr);
+  const int64_t E = static_cast<int64_t>(geo.entries.size());
+  const bool want_sums = req.reference_points || req.lidar2img || req.weights;
+  SamplingGradients out;
+  std::vector<T*> grad_ptrs;
+  if (req.feats) {
+    for (const at::Tensor& f : pr.feats) {
+      out.feats.push_back(at::empty_like(f, at::MemoryFormat::Preserve));  // every element written below
+      grad_ptrs.push_back(out.feats.back().data_ptr<T>());
+    }
+  }
+  // The masked average divides by a per-row count: its gradient is grad_out / count.
+  at::Tensor go = grad_out;
+  if (geo.average) {
+    const at::Tensor denominator = at::from_blob(const_cast<T*>(geo.row_denominator.data()), {pr.B, pr.Q, 1},
+                                                 grad_out.options());
+    go = grad_out / denominator;
+  }
+  TapSums<T> sums(want_sums ? E * pr.L * pr.G * 3 : 0, T(0));
+  if (req.feats || want_sums) {
+    if (is_channels_last(pr)) {
+      const T* go_bqc = go.data_ptr<T>();
+      if (want_sums) backward_sums_channels_last(pr, levels, geo, go_bqc, sums);
+      if (req.feats) backward_feats_channels_last(pr, levels, geo, go_bqc, grad_ptrs);
+    } else {
+      const at::Tensor go_bcq = go.transpose(1, 2).contiguous();
+      backward_planes(pr, levels, geo, go_bcq.data_ptr<T>(), grad_ptrs, want_sums ? &sums : nullptr);
+    }
+  }
+  const auto opts = grad_out.options();
+  if (req.reference_points) out.reference_points = at::zeros(pr.reference_points.sizes(), opts);
+  if (req.lidar2img) out.lidar2img = at::zeros(pr.lidar2img.sizes(), opts);
+  if (req.weights) out.weights = at::zeros(pr.weights->sizes(), opts);
+  if (want_sums) finish_geometry_gradients(pr, levels, geo, sums, req, out);
+  return out;
+}
+
+template <typename T>
+std::tuple<at::Tensor, at::Tensor> forward_typed(const SamplingProblem& pr) {
+  const std::vector<Level> levels = describe_levels(pr);
+  const auto opts = pr.reference_points.options();
+  at::Tensor mask = at::empty({pr.B, pr.Q, pr.N, pr.P}, opts.dtype(at::kBool));
+  const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>());
+  if (is_channels_last(pr)) {
+    at::Tensor out = at::empty({pr.B, pr.Q, pr.C}, opts);
+    forward_channels_last(pr, levels, geo, out.data_ptr<T>());
+    return {out, mask};
+  }
+  at::Tensor out_bcq = at::empty({pr.B, pr.C, pr.Q}, opts);
+  forward_planes(pr, levels, geo, out_bcq.data_ptr<T>());
+  return {out_bcq.transpose(1, 2).contiguous(), mask};
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> sampling_forward(const SamplingProblem& problem) {
+  return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling",
+                                    [&] { return forward_typed<scalar_t>(problem); });
+}
+
+SamplingGradients sampling_backward(const SamplingProblem& problem, const at::Tensor& grad_out,
+                                    const GradientRequest& request) {
+  return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling_backward",
+                                    [&] { return backward_typed<scalar_t>(problem, grad_out, request); });
+}
+
+}  // namespace detr3d_ops

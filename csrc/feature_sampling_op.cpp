@@ -1,0 +1,145 @@
+// Schema, argument checks and CPU registration of detr3d_ops::feature_sampling and its backward.
+//
+// The Python wrapper validates the public arguments with friendlier messages; these checks exist so that a
+// direct torch.ops call can never make the kernels read or write out of bounds.
+#include <Python.h>
+#include <torch/library.h>
+
+#include <cmath>
+
+#include "feature_sampling.h"
+
+namespace detr3d_ops {
+namespace {
+
+void check_float(const at::Tensor& t, const char* name, at::ScalarType dtype) {
+  TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected dtype ", dtype, " like feats[0], got ",
+                   t.scalar_type());
+  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
+}
+
+SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& reference_points,
+                             const at::Tensor& lidar2img, double image_height, double image_width,
+                             std::optional<at::ArrayRef<double>> pc_range, const std::optional<at::Tensor>& weights,
+                             double eps) {
+  TORCH_CHECK_VALUE(!feats.empty(), "feats: expected at least one feature level, got none");
+  const at::Tensor& first = feats[0];
+  TORCH_CHECK_VALUE(first.dim() == 5, "feats[0]: expected a 5-D tensor (B, N, C, H, W), got ", first.sizes());
+  const auto dtype = first.scalar_type();
+  TORCH_CHECK_TYPE(dtype == at::kFloat || dtype == at::kDouble, "feats[0]: expected float32 or float64, got ",
+                   dtype);
+  SamplingProblem p;
+  p.B = first.size(0);
+  p.N = first.size(1);
+  p.C = first.size(2);
+  p.L = static_cast<int64_t>(feats.size());
+  for (int64_t l = 0; l < p.L; ++l) {
+    const at::Tensor& f = feats[l];
+    const std::string name = "feats[" + std::to_string(l) + "]";
+    TORCH_CHECK_VALUE(f.dim() == 5, name, ": expected a 5-D tensor (B, N, C, H, W), got ", f.sizes());
+    check_float(f, name.c_str(), dtype);
+    TORCH_CHECK_VALUE(f.size(0) == p.B && f.size(1) == p.N && f.size(2) == p.C, name,
+                      ": expected (B, N, C) = (", p.B, ", ", p.N, ", ", p.C, ") like feats[0], got ", f.sizes());
+    TORCH_CHECK_VALUE(f.size(3) >= 1 && f.size(4) >= 1, name, ": expected H and W >= 1, got ", f.sizes());
+    p.feats.push_back(f.is_non_overlapping_and_dense() ? f : f.contiguous());
+  }
+  TORCH_CHECK_VALUE(reference_points.dim() == 4 && reference_points.size(0) == p.B &&
+                        reference_points.size(3) == 3,
+                    "reference_points: expected shape (B=", p.B, ", Q, P, 3), got ", reference_points.sizes());
+  check_float(reference_points, "reference_points", dtype);
+  p.Q = reference_points.size(1);
+  p.P = reference_points.size(2);
+  p.reference_points = reference_points.contiguous();
+  TORCH_CHECK_VALUE(lidar2img.dim() == 4 && lidar2img.size(0) == p.B && lidar2img.size(1) == p.N &&
+                        lidar2img.size(2) == 4 && lidar2img.size(3) == 4,
+                    "lidar2img: expected shape (B=", p.B, ", N=", p.N, ", 4, 4), got ", lidar2img.sizes());
+  check_float(lidar2img, "lidar2img", dtype);
+  p.lidar2img = lidar2img.contiguous();
+  if (weights.has_value()) {
+    const at::Tensor& w = *weights;
+    TORCH_CHECK_VALUE(w.dim() == 6 && w.size(0) == p.B && w.size(1) == p.Q && w.size(2) == p.N &&
+                          w.size(3) == p.P && w.size(4) == p.L && w.size(5) >= 1,
+                      "weights: expected shape (B, Q, N, P, L, G) = (", p.B, ", ", p.Q, ", ", p.N, ", ", p.P,
+                      ", ", p.L, ", G), got ", w.sizes());
+    TORCH_CHECK_VALUE(p.C % w.size(5) == 0, "weights: the group count G=", w.size(5),
+                      " must divide the channel count C=", p.C);
+    check_float(w, "weights", dtype);
+    p.G = w.size(5);
+    p.weights = w.contiguous();
+  }
+  if (pc_range.has_value()) {
+    TORCH_CHECK_VALUE(pc_range->size() == 6, "pc_range: expected 6 numbers, got ", pc_range->size());
+    std::array<double, 6> r{};
+    for (size_t i = 0; i < 6; ++i) {
+      r[i] = (*pc_range)[i];
+      TORCH_CHECK_VALUE(std::isfinite(r[i]), "pc_range[", i, "]: expected a finite number, got ", r[i]);
+    }
+    p.pc_range = r;
+  }
+  TORCH_CHECK_VALUE(std::isfinite(image_height) && image_height > 0,
+                    "image_height: expected a positive finite number, got ", image_height);
+  TORCH_CHECK_VALUE(std::isfinite(image_width) && image_width > 0,
+                    "image_width: expected a positive finite number, got ", image_width);
+  TORCH_CHECK_VALUE(std::isfinite(eps) && eps > 0, "eps: expected a positive finite number, got ", eps);
+  p.image_height = image_height;
+  p.image_width = image_width;
+  p.eps = eps;
+  return p;
+}
+
+std::tuple<at::Tensor, at::Tensor> feature_sampling_cpu(const at::TensorList feats,
+                                                        const at::Tensor& reference_points,
+                                                        const at::Tensor& lidar2img, double image_height,
+                                                        double image_width, std::optional<at::ArrayRef<double>> pc_range,
+                                                        const std::optional<at::Tensor>& weights, double eps) {
+  const SamplingProblem problem =
+      make_problem(feats, reference_points, lidar2img, image_height, image_width, pc_range, weights, eps);
+  return sampling_forward(problem);
+}
+
+std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor, at::Tensor> feature_sampling_backward_cpu(
+    const at::Tensor& grad_out, const at::TensorList feats, const at::Tensor& reference_points,
+    const at::Tensor& lidar2img, double image_height, double image_width, std::optional<at::ArrayRef<double>> pc_range,
+    const std::optional<at::Tensor>& weights, double eps, std::array<bool, 4> output_mask) {
+  const SamplingProblem problem =
+      make_problem(feats, reference_points, lidar2img, image_height, image_width, pc_range, weights, eps);
+  TORCH_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == problem.B && grad_out.size(1) == problem.Q &&
+                        grad_out.size(2) == problem.C,
+                    "grad_out: expected shape (B, Q, C) = (", problem.B, ", ", problem.Q, ", ", problem.C,
+                    "), got ", grad_out.sizes());
+  check_float(grad_out, "grad_out", feats[0].scalar_type());
+  GradientRequest request;
+  request.feats = output_mask[0];
+  request.reference_points = output_mask[1];
+  request.lidar2img = output_mask[2];
+  request.weights = output_mask[3] && problem.weights.has_value();
+  SamplingGradients g = sampling_backward(problem, grad_out.contiguous(), request);
+  // Gradients nobody asked for are returned as empty tensors (a custom op cannot return None).
+  const auto none = [&](at::Tensor& t) { return t.defined() ? t : grad_out.new_empty({0}); };
+  return {g.feats, none(g.reference_points), none(g.lidar2img), none(g.weights)};
+}
+
+}  // namespace
+
+TORCH_LIBRARY(detr3d_ops, m) {
+  m.def(
+      "feature_sampling(Tensor[] feats, Tensor reference_points, Tensor lidar2img, float image_height, "
+      "float image_width, float[]? pc_range, Tensor? weights, float eps) -> (Tensor, Tensor)");
+  m.def(
+      "feature_sampling_backward(Tensor grad_out, Tensor[] feats, Tensor reference_points, Tensor lidar2img, "
+      "float image_height, float image_width, float[]? pc_range, Tensor? weights, float eps, "
+      "bool[4] output_mask) -> (Tensor[], Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(detr3d_ops, CPU, m) {
+  m.impl("feature_sampling", &feature_sampling_cpu);
+  m.impl("feature_sampling_backward", &feature_sampling_backward_cpu);
+}
+
+}  // namespace detr3d_ops
+
+// A module object for `import detr3d_ops._C`, whose only job is to load the library and register the ops.
+extern "C" PyMODINIT_FUNC PyInit__C(void) {
+  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+  return PyModule_Create(&module_def);
+}

@@ -1,0 +1,59 @@
+"""detr3d_ops: DETR3D's multi-view feature sampling as one fused PyTorch operator (CPU, with backward).
+
+`feature_sampling` projects 3D reference points into every camera, masks projections behind or outside the
+images, bilinearly samples every FPN level and averages or weight-sums the samples, in one C++ op with a
+hand-written, deterministic backward. `reference.feature_sampling` is the plain grid_sample chain it replaces.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from detr3d_ops import (
+    _registration,  # noqa: F401  (registers fake kernels and autograd)
+    reference,
+)
+from detr3d_ops._validation import normalize
+
+__all__ = ["feature_sampling", "reference"]
+
+
+def feature_sampling(
+    feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_size: Sequence[float],
+    pc_range: Sequence[float] | None = None,
+    weights: torch.Tensor | None = None,
+    eps: float = 1e-5,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample multi-view, multi-level image features at the projections of 3D reference points.
+
+    Args:
+        feats: L feature levels, each (B, N, C, H_l, W_l) covering the whole (padded) image.
+        reference_points: (B, Q, 3) or (B, Q, P, 3); metric lidar-frame points, or in [0, 1] with pc_range.
+        lidar2img: (B, N, 4, 4) lidar-to-pixel projection matrices.
+        image_size: (H_img, W_img) in pixels, the image the feature maps cover.
+        pc_range: None, or (x_min, y_min, z_min, x_max, y_max, z_max) to denormalise the points.
+        weights: None for the masked average over visible (camera, point, level) samples (the paper's eq. 4),
+            or (B, Q, N, P, L) / (B, Q, N, P, L, G) weights (channel c uses group c // (C // G)).
+        eps: depth below which a projection counts as behind the camera.
+
+    Returns:
+        out (B, Q, C) and mask (B, Q, N, P) bool (True where the projection is valid).
+    """
+    args = normalize(feats, reference_points, lidar2img, image_size, pc_range, weights, eps)
+    if args.feats[0].device.type != "cpu":
+        return reference._sample(args)
+    return torch.ops.detr3d_ops.feature_sampling(
+        list(args.feats),
+        args.reference_points,
+        args.lidar2img,
+        args.image_height,
+        args.image_width,
+        list(args.pc_range) if args.pc_range is not None else None,
+        args.weights,
+        args.eps,
+    )

@@ -1,0 +1,192 @@
+"""Argument checking and normalisation shared by the fused op, its fake kernel and the reference chain.
+
+Every misuse is reported here, at the boundary, with the argument's name and the expected vs actual value;
+the C++ kernels re-check shapes only so that a direct `torch.ops` call can never read out of bounds.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class SamplingArgs:
+    """Inputs in the op's canonical form: points (B, Q, P, 3), weights (B, Q, N, P, L, G) or None."""
+
+    feats: tuple[torch.Tensor, ...]
+    reference_points: torch.Tensor
+    lidar2img: torch.Tensor
+    image_height: float
+    image_width: float
+    pc_range: tuple[float, ...] | None
+    weights: torch.Tensor | None
+    eps: float
+    grouped_weights: bool  # the caller passed weights with a G axis
+
+
+def _positive_finite(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}: expected a positive finite number, got {value}")
+    return value
+
+
+def _image_size(image_size: object) -> tuple[float, float]:
+    if isinstance(image_size, torch.Tensor):
+        image_size = image_size.tolist()
+    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
+        raise ValueError(f"image_size: expected (H_img, W_img), two positive numbers, got {image_size!r}")
+    return _positive_finite("image_size[0] (H_img)", image_size[0]), _positive_finite(
+        "image_size[1] (W_img)", image_size[1]
+    )
+
+
+def _pc_range(pc_range: object) -> tuple[float, ...] | None:
+    if pc_range is None:
+        return None
+    if isinstance(pc_range, torch.Tensor):
+        pc_range = pc_range.tolist()
+    if isinstance(pc_range, (str, bytes)) or not isinstance(pc_range, Sequence) or len(pc_range) != 6:
+        raise ValueError(
+            f"pc_range: expected None or 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max), got {pc_range!r}"
+        )
+    values = []
+    for i, v in enumerate(pc_range):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+            raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
+        values.append(float(v))
+    for axis, name in enumerate("xyz"):
+        if not values[axis] < values[axis + 3]:
+            raise ValueError(
+                f"pc_range: expected {name}_min < {name}_max, got {values[axis]} and {values[axis + 3]}"
+            )
+    return tuple(values)
+
+
+def _tensor(name: str, value: object) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+    if not value.dtype.is_floating_point:
+        raise TypeError(f"{name}: expected a floating-point tensor (float32 or float64), got {value.dtype}")
+    return value
+
+
+def check_tensors(
+    feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    weights: torch.Tensor | None,
+) -> None:
+    """Check the canonical-form tensors: points (B, Q, P, 3), weights (B, Q, N, P, L, G) or None."""
+    if isinstance(feats, torch.Tensor) or not isinstance(feats, Sequence):
+        raise TypeError(
+            f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
+        )
+    if len(feats) == 0:
+        raise ValueError("feats: expected at least one feature level, got an empty sequence")
+    first = _tensor("feats[0]", feats[0])
+    if first.dim() != 5:
+        raise ValueError(f"feats[0]: expected a 5-D tensor (B, N, C, H, W), got shape {tuple(first.shape)}")
+    if first.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"feats[0]: expected float32 or float64, got {first.dtype}")
+    dtype, device = first.dtype, first.device
+    B, N, C = first.shape[:3]
+    for level, feat in enumerate(feats):
+        name = f"feats[{level}]"
+        feat = _tensor(name, feat)
+        if feat.dim() != 5:
+            raise ValueError(f"{name}: expected a 5-D tensor (B, N, C, H, W), got shape {tuple(feat.shape)}")
+        if feat.dtype != dtype:
+            raise TypeError(f"{name}: expected dtype {dtype} like feats[0], got {feat.dtype}")
+        if feat.device != device:
+            raise ValueError(f"{name}: expected device {device} like feats[0], got {feat.device}")
+        if tuple(feat.shape[:3]) != (B, N, C):
+            raise ValueError(
+                f"{name}: expected (B, N, C) = {(B, N, C)} like feats[0], got {tuple(feat.shape[:3])}"
+            )
+        if feat.shape[3] < 1 or feat.shape[4] < 1:
+            raise ValueError(f"{name}: expected H and W >= 1, got shape {tuple(feat.shape)}")
+
+    def same(name: str, t: torch.Tensor) -> None:
+        if t.dtype != dtype:
+            raise TypeError(f"{name}: expected dtype {dtype} like feats, got {t.dtype}")
+        if t.device != device:
+            raise ValueError(f"{name}: expected device {device} like feats, got {t.device}")
+
+    points = _tensor("reference_points", reference_points)
+    if points.dim() != 4 or points.shape[0] != B or points.shape[3] != 3:
+        raise ValueError(
+            f"reference_points: expected shape (B={B}, Q, 3) or (B={B}, Q, P, 3), got {tuple(points.shape)}"
+        )
+    same("reference_points", points)
+    Q, P = points.shape[1], points.shape[2]
+    matrices = _tensor("lidar2img", lidar2img)
+    if tuple(matrices.shape) != (B, N, 4, 4):
+        raise ValueError(f"lidar2img: expected shape (B={B}, N={N}, 4, 4), got {tuple(matrices.shape)}")
+    same("lidar2img", matrices)
+    if weights is not None:
+        w = _tensor("weights", weights)
+        L = len(feats)
+        if w.dim() != 6 or tuple(w.shape[:5]) != (B, Q, N, P, L) or w.shape[5] < 1:
+            raise ValueError(
+                f"weights: expected shape (B, Q, N, P, L) = {(B, Q, N, P, L)} or (B, Q, N, P, L, G), "
+                f"got {tuple(w.shape)}"
+            )
+        if C % w.shape[5] != 0:
+            raise ValueError(f"weights: the group count G={w.shape[5]} must divide the channel count C={C}")
+        same("weights", w)
+
+
+def normalize(
+    feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_size: Sequence[float],
+    pc_range: Sequence[float] | None,
+    weights: torch.Tensor | None,
+    eps: float,
+) -> SamplingArgs:
+    """Validate the public arguments and bring them into the op's canonical form."""
+    if isinstance(feats, torch.Tensor) or not isinstance(feats, Sequence):
+        raise TypeError(
+            f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
+        )
+    feats = tuple(feats)
+    points = _tensor("reference_points", reference_points)
+    if points.dim() == 3:
+        points = points.unsqueeze(2)
+    elif points.dim() != 4:
+        raise ValueError(
+            f"reference_points: expected shape (B, Q, 3) or (B, Q, P, 3), got {tuple(reference_points.shape)}"
+        )
+    grouped = False
+    if weights is not None:
+        w = _tensor("weights", weights)
+        if w.dim() == 5:
+            weights = w.unsqueeze(-1)
+        elif w.dim() == 6:
+            grouped = True
+        else:
+            raise ValueError(
+                f"weights: expected None, (B, Q, N, P, L) or (B, Q, N, P, L, G), got shape {tuple(w.shape)}"
+            )
+    check_tensors(feats, points, lidar2img, weights)
+    height, width = _image_size(image_size)
+    return SamplingArgs(
+        feats=feats,
+        reference_points=points,
+        lidar2img=lidar2img,
+        image_height=height,
+        image_width=width,
+        pc_range=_pc_range(pc_range),
+        weights=weights,
+        eps=_positive_finite("eps", eps),
+        grouped_weights=grouped,
+    )

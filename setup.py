@@ -1,0 +1,61 @@
+"""Build of detr3d_ops._C, the fused multi-view feature-sampling operator (CPU, C++17, OpenMP).
+
+Environment switches:
+  DETR3D_NATIVE=1    compile for this machine's CPU (-march=native) instead of the portable default.
+  DETR3D_SANITIZE=1  AddressSanitizer + UndefinedBehaviorSanitizer build (run with the ASan runtime preloaded).
+  DETR3D_DEBUG=1     -O0 -g, for debuggers.
+"""
+
+import glob
+import os
+
+from setuptools import find_packages, setup
+from torch.utils.cpp_extension import BuildExtension, CppExtension
+
+
+def _flags() -> tuple[list[str], list[str]]:
+    compile_args = ["-std=c++17", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wall"]
+    link_args = ["-fopenmp"]
+    if os.environ.get("DETR3D_DEBUG") == "1":
+        compile_args += ["-O0", "-g"]
+    else:
+        compile_args += ["-O3"]
+    if os.environ.get("DETR3D_NATIVE") == "1":
+        compile_args += ["-march=native"]
+    if os.environ.get("DETR3D_SANITIZE") == "1":
+        sanitize = [
+            "-fsanitize=address,undefined",
+            "-fno-omit-frame-pointer",
+            "-fno-sanitize-recover=undefined",
+        ]
+        compile_args += sanitize + ["-g"]
+        link_args += sanitize
+    return compile_args, link_args
+
+
+compile_args, link_args = _flags()
+
+setup(
+    name="detr3d",
+    version="0.1.0",
+    description="DETR3D multi-camera 3D detection on a fused, CPU-vectorised feature-sampling operator",
+    packages=find_packages(include=["detr3d", "detr3d.*", "detr3d_ops", "detr3d_ops.*"]),
+    package_data={"detr3d": ["data/*.json", "configs/*.json", "configs/*.yaml"]},
+    python_requires=">=3.10",
+    install_requires=["torch>=2.4", "numpy", "scipy", "tqdm"],
+    extras_require={
+        "nuscenes": ["nuscenes-devkit>=1.1.10", "numpy<2"],
+        "viz": ["matplotlib"],
+        "test": ["pytest", "hypothesis", "ruff", "nuscenes-devkit>=1.1.10", "numpy<2"],
+    },
+    ext_modules=[
+        CppExtension(
+            name="detr3d_ops._C",
+            sources=sorted(glob.glob("csrc/*.cpp")),
+            extra_compile_args=compile_args,
+            extra_link_args=link_args,
+        )
+    ],
+    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    entry_points={"console_scripts": ["detr3d = detr3d.cli:main"]},
+)

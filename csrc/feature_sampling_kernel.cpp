@@ -96,6 +96,7 @@ struct Entry {  // one valid (b, q, n, p)
 
 template <typename T>
 struct Tap {  // footprint of one entry on one level
+  int64_t e, q;     // the entry and its query
   int64_t offset;   // element offset of tap (y0, x0) in a plane / map (used only for taps inside)
   int64_t x0, y0;
   T xw, xe, yn, ys;  // ix - x0, x0 + 1 - ix, iy - y0, y0 + 1 - iy
@@ -108,10 +109,12 @@ struct Geometry {
   std::vector<Entry<T>> entries;        // (b, q, n, p) order
   std::vector<int64_t> row_start;       // B * Q + 1: entries of output row (b, q)
   std::vector<T> row_denominator;       // B * Q: masked-average divisor (weights mode: unused)
-  std::vector<Tap<T>> taps;             // E * L
   std::vector<T> coef;                  // E * L * G: attention weight (masked average: 1)
+  // Taps grouped in (b, n, l) buckets, each sorted by (y0, x0, entry): a plane is then walked in memory
+  // order, and the channels-last backward finds the taps touching an image row with two lookups.
+  std::vector<Tap<T>> taps;             // E * L
   std::vector<int64_t> bucket_start;    // B * N * L + 1
-  std::vector<int64_t> bucket_entries;  // per (b, n, l): entries sorted by (y0, x0, index)
+  std::vector<int64_t> tap_of;          // E * L: position in `taps` of entry e's tap on level l
   bool average = true;
 };
 
@@ -129,13 +132,15 @@ bool is_channels_last(const SamplingProblem& pr) {
 }
 
 template <typename T>
-Tap<T> make_tap(const Entry<T>& e, const Level& lv) {
+Tap<T> make_tap(const Entry<T>& e, int64_t index, const Level& lv) {
   // grid_sample (bilinear, zeros, align_corners=False): ix = ((gx + 1) W - 1) / 2, rounded as PyTorch's
   // vectorised CPU kernel rounds it (one fused multiply-add), so that both pick the same taps and weights.
   const T ix = std::fma(e.gx + T(1), static_cast<T>(lv.W) / T(2), T(-0.5));
   const T iy = std::fma(e.gy + T(1), static_cast<T>(lv.H) / T(2), T(-0.5));
   const T fx = std::floor(ix), fy = std::floor(iy);
   Tap<T> t;
+  t.e = index;
+  t.q = e.q;
   t.x0 = static_cast<int64_t>(fx);
   t.y0 = static_cast<int64_t>(fy);
   t.xw = ix - fx;
@@ -208,43 +213,37 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
   geo.row_start[B * Q] = static_cast<int64_t>(geo.entries.size());
 
   const int64_t E = static_cast<int64_t>(geo.entries.size());
-  geo.taps.resize(E * L);
   geo.coef.assign(E * L * G, T(1));
   const T* weights = pr.weights ? pr.weights->data_ptr<T>() : nullptr;
-  for (int64_t e = 0; e < E; ++e) {
-    const Entry<T>& en = geo.entries[e];
-    for (int64_t l = 0; l < L; ++l) geo.taps[e * L + l] = make_tap(en, levels[l]);
-    if (weights != nullptr) {
+  if (weights != nullptr) {
+    for (int64_t e = 0; e < E; ++e) {
+      const Entry<T>& en = geo.entries[e];
       const T* w = weights + (((en.b * Q + en.q) * N + en.n) * P + en.p) * L * G;
       std::copy(w, w + L * G, geo.coef.begin() + e * L * G);
     }
   }
-
-  // Per (b, n, l) buckets sorted by (y0, x0, entry): planes are then walked in memory order, and the
-  // channels-last backward finds the entries touching an image row with two lookups.
   const int64_t buckets = B * N * L;
   geo.bucket_start.assign(buckets + 1, 0);
   for (const Entry<T>& en : geo.entries) {
     for (int64_t l = 0; l < L; ++l) ++geo.bucket_start[(en.b * N + en.n) * L + l + 1];
   }
   for (int64_t k = 0; k < buckets; ++k) geo.bucket_start[k + 1] += geo.bucket_start[k];
-  geo.bucket_entries.resize(E * L);
+  geo.taps.resize(E * L);
   std::vector<int64_t> fill(geo.bucket_start.begin(), geo.bucket_start.end() - 1);
   for (int64_t e = 0; e < E; ++e) {
     const Entry<T>& en = geo.entries[e];
-    for (int64_t l = 0; l < L; ++l) geo.bucket_entries[fill[(en.b * N + en.n) * L + l]++] = e;
+    for (int64_t l = 0; l < L; ++l) geo.taps[fill[(en.b * N + en.n) * L + l]++] = make_tap(en, e, levels[l]);
   }
+  geo.tap_of.resize(E * L);
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
-    auto first = geo.bucket_entries.begin() + geo.bucket_start[k];
-    auto last = geo.bucket_entries.begin() + geo.bucket_start[k + 1];
-    std::sort(first, last, [&](int64_t a, int64_t b) {
-      const Tap<T>& ta = geo.taps[a * L + l];
-      const Tap<T>& tb = geo.taps[b * L + l];
-      if (ta.y0 != tb.y0) return ta.y0 < tb.y0;
-      if (ta.x0 != tb.x0) return ta.x0 < tb.x0;
-      return a < b;
+    auto first = geo.taps.begin() + geo.bucket_start[k], last = geo.taps.begin() + geo.bucket_start[k + 1];
+    std::sort(first, last, [](const Tap<T>& a, const Tap<T>& b) {
+      if (a.y0 != b.y0) return a.y0 < b.y0;
+      if (a.x0 != b.x0) return a.x0 < b.x0;
+      return a.e < b.e;
     });
+    for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) geo.tap_of[geo.taps[i].e * L + l] = i;
   }
   return geo;
 }
@@ -272,29 +271,50 @@ inline T sample_plane(const T* plane, const Tap<T>& t, int64_t sX, int64_t sY) {
 // ---------------------------------------------------------------------------------------------------------
 // Forward
 // ---------------------------------------------------------------------------------------------------------
+constexpr int64_t kPlaneChunk = 16;  // channels per plane-kernel task
+
+// Prefetch, into L2, the two cache lines a tap reads in the plane the walk visits next.
+template <typename T>
+inline void prefetch_tap(const T* next_plane, const Tap<T>& t, int64_t sY) {
+  __builtin_prefetch(next_plane + t.offset, 0, 2);
+  __builtin_prefetch(next_plane + t.offset + sY, 0, 2);
+}
+
 template <typename T>
 void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                     T* out_bcq) {
   const int64_t N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const int64_t chunks = (C + kPlaneChunk - 1) / kPlaneChunk;
   const std::vector<const T*> data = level_data<T>(pr);
-  at::parallel_for(0, pr.B * C, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, pr.B * chunks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
-      const int64_t b = task / C, c = task % C, g = c / group;
-      T* acc = out_bcq + task * Q;
-      std::fill(acc, acc + Q, T(0));
+      const int64_t b = task / chunks, c_begin = (task % chunks) * kPlaneChunk;
+      const int64_t c_end = std::min(C, c_begin + kPlaneChunk);
+      std::fill(out_bcq + (b * C + c_begin) * Q, out_bcq + (b * C + c_end) * Q, T(0));
       for (int64_t n = 0; n < N; ++n) {
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
-          const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
           const int64_t bucket = (b * N + n) * L + l;
-          for (int64_t k = geo.bucket_start[bucket]; k < geo.bucket_start[bucket + 1]; ++k) {
-            const int64_t e = geo.bucket_entries[k];
-            acc[geo.entries[e].q] += geo.coef[(e * L + l) * G + g] * sample_plane(plane, geo.taps[e * L + l], lv.sX, lv.sY);
+          const Tap<T>* first = geo.taps.data() + geo.bucket_start[bucket];
+          const Tap<T>* last = geo.taps.data() + geo.bucket_start[bucket + 1];
+          for (int64_t c = c_begin; c < c_end; ++c) {
+            // The next channel's plane has the same taps: fetch its lines while this plane is summed.
+            const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
+            const T* next = c + 1 < c_end ? plane + lv.sC : plane;
+            const T* coef = geo.coef.data() + c / group;
+            T* acc = out_bcq + (b * C + c) * Q;
+            for (const Tap<T>* t = first; t != last; ++t) {
+              prefetch_tap(next, *t, lv.sY);
+              acc[t->q] += coef[(t->e * L + l) * G] * sample_plane(plane, *t, lv.sX, lv.sY);
+            }
           }
         }
       }
       if (geo.average) {
-        for (int64_t q = 0; q < Q; ++q) acc[q] /= geo.row_denominator[b * Q + q];
+        for (int64_t c = c_begin; c < c_end; ++c) {
+          T* acc = out_bcq + (b * C + c) * Q;
+          for (int64_t q = 0; q < Q; ++q) acc[q] /= geo.row_denominator[b * Q + q];
+        }
       }
     }
   });
@@ -328,7 +348,7 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         const Entry<T>& en = geo.entries[e];
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
-          const Tap<T>& tap = geo.taps[e * L + l];
+          const Tap<T>& tap = geo.taps[geo.tap_of[e * L + l]];
           const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, tap, lv, zeros.data());
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;
@@ -378,40 +398,43 @@ template <typename T>
 void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                      const T* go_bcq, const std::vector<T*>& grad_feats, TapSums<T>* sums) {
   const int64_t B = pr.B, N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
-  const int64_t E = static_cast<int64_t>(geo.entries.size());
+  const int64_t taps = static_cast<int64_t>(geo.taps.size());
   const int64_t cs = chunk_size(group), chunks = C / cs;
   const bool want_feats = !grad_feats.empty(), want_sums = sums != nullptr;
   const std::vector<const T*> data = level_data<T>(pr);
-  std::vector<T> partial(want_sums ? chunks * E * L * 3 : 0, T(0));  // (chunk, entry, level, 3)
+  std::vector<T> partial(want_sums ? chunks * taps * 3 : 0, T(0));  // (chunk, tap, 3)
   at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
-      const int64_t b = task / chunks, chunk = task % chunks, g = chunk * cs / group;
-      T* part = want_sums ? partial.data() + chunk * E * L * 3 : nullptr;
-      for (int64_t c = chunk * cs; c < (chunk + 1) * cs; ++c) {
-        const T* go = go_bcq + (b * C + c) * Q;
-        for (int64_t n = 0; n < N; ++n) {
-          for (int64_t l = 0; l < L; ++l) {
-            const Level& lv = levels[l];
+      const int64_t b = task / chunks, chunk = task % chunks;
+      T* part = want_sums ? partial.data() + chunk * taps * 3 : nullptr;
+      for (int64_t n = 0; n < N; ++n) {
+        for (int64_t l = 0; l < L; ++l) {
+          const Level& lv = levels[l];
+          const int64_t bucket = (b * N + n) * L + l;
+          const int64_t k_begin = geo.bucket_start[bucket], k_end = geo.bucket_start[bucket + 1];
+          for (int64_t c = chunk * cs; c < (chunk + 1) * cs; ++c) {
+            const T* go = go_bcq + (b * C + c) * Q;
+            const T* coef = geo.coef.data() + c / group;
             const int64_t base = b * lv.sB + n * lv.sN + c * lv.sC;
             const T* plane = data[l] + base;
+            const T* next = c + 1 < (chunk + 1) * cs ? plane + lv.sC : plane;
             T* gplane = want_feats ? grad_feats[l] + base : nullptr;
             if (want_feats) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
-            const int64_t bucket = (b * N + n) * L + l;
-            for (int64_t k = geo.bucket_start[bucket]; k < geo.bucket_start[bucket + 1]; ++k) {
-              const int64_t e = geo.bucket_entries[k];
-              const Tap<T>& t = geo.taps[e * L + l];
-              const T gq = go[geo.entries[e].q];
+            for (int64_t k = k_begin; k < k_end; ++k) {
+              const Tap<T>& t = geo.taps[k];
+              const T gq = go[t.q];
               const int64_t o[4] = {t.offset, t.offset + lv.sX, t.offset + lv.sY, t.offset + lv.sY + lv.sX};
               if (want_sums) {
+                prefetch_tap(next, t, lv.sY);
                 T v[4];
                 for (int j = 0; j < 4; ++j) v[j] = (t.inside >> j) & 1u ? plane[o[j]] : T(0);
-                T* acc = part + (e * L + l) * 3;
+                T* acc = part + k * 3;
                 acc[0] += gq * (v[0] * t.w[0] + v[1] * t.w[1] + v[2] * t.w[2] + v[3] * t.w[3]);
                 acc[1] += gq * ((v[1] - v[0]) * t.ys + (v[3] - v[2]) * t.yn);
                 acc[2] += gq * ((v[2] - v[0]) * t.xe + (v[3] - v[1]) * t.xw);
               }
               if (want_feats) {
-                const T gv = gq * geo.coef[(e * L + l) * G + g];
+                const T gv = gq * coef[(t.e * L + l) * G];
                 for (int j = 0; j < 4; ++j) {
                   if ((t.inside >> j) & 1u) gplane[o[j]] += gv * t.w[j];
                 }
@@ -425,17 +448,17 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
   if (!want_sums) return;
   // Reduce the chunks of each group in chunk order (fixed, independent of the thread count).
   const int64_t per_group = group / cs;
-  at::parallel_for(0, E, 64, [&](int64_t begin, int64_t end) {
-    for (int64_t e = begin; e < end; ++e) {
-      for (int64_t l = 0; l < L; ++l) {
-        for (int64_t g = 0; g < G; ++g) {
-          T r[3] = {0, 0, 0};
-          for (int64_t chunk = g * per_group; chunk < (g + 1) * per_group; ++chunk) {
-            const T* src = partial.data() + ((chunk * E + e) * L + l) * 3;
-            for (int j = 0; j < 3; ++j) r[j] += src[j];
-          }
-          std::copy(r, r + 3, sums->begin() + ((e * L + l) * G + g) * 3);
+  at::parallel_for(0, taps, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t k = begin; k < end; ++k) {
+      const int64_t l = (std::upper_bound(geo.bucket_start.begin(), geo.bucket_start.end(), k) -
+                         geo.bucket_start.begin() - 1) % L;
+      for (int64_t g = 0; g < G; ++g) {
+        T r[3] = {0, 0, 0};
+        for (int64_t chunk = g * per_group; chunk < (g + 1) * per_group; ++chunk) {
+          const T* src = partial.data() + (chunk * taps + k) * 3;
+          for (int j = 0; j < 3; ++j) r[j] += src[j];
         }
+        std::copy(r, r + 3, sums->begin() + ((geo.taps[k].e * L + l) * G + g) * 3);
       }
     }
   });
@@ -454,7 +477,7 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
         const Entry<T>& en = geo.entries[e];
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
-          const Tap<T>& t = geo.taps[e * L + l];
+          const Tap<T>& t = geo.taps[geo.tap_of[e * L + l]];
           const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, t, lv, zeros.data());
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;
@@ -483,7 +506,7 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const int64_t bucket = bn * L + l;
       int64_t k = geo.bucket_start[bucket];
       for (int64_t j = 0; j < H + 2; ++j) {
-        while (k < geo.bucket_start[bucket + 1] && geo.taps[geo.bucket_entries[k] * L + l].y0 + 1 < j) ++k;
+        while (k < geo.bucket_start[bucket + 1] && geo.taps[k].y0 + 1 < j) ++k;
         row_first[l][bn * (H + 2) + j] = k;
       }
     }
@@ -500,8 +523,8 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const int64_t bucket = bn * L + l;
       const int64_t* first = row_first[l].data() + bn * (lv.H + 2);
       for (int64_t k = first[y]; k < first[y + 2]; ++k) {
-        const int64_t e = geo.bucket_entries[k];
-        const Tap<T>& t = geo.taps[e * L + l];
+        const Tap<T>& t = geo.taps[k];
+        const int64_t e = t.e;
         const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
         (void)bucket;
         const T* go = go_bqc + (b * Q + geo.entries[e].q) * C;

@@ -67,7 +67,7 @@ def _backward_formula(ctx, grad_out, _grad_mask):
     want_feats = bool(needs[0]) if isinstance(needs[0], bool) else any(needs[0])
     want = [want_feats, bool(needs[1]), bool(needs[2]), bool(needs[6]) and weights is not None]
     if not any(want):
-        return None, None, None, None, None, None, None, None
+        return [None] * ctx.num_levels, None, None, None, None, None, None, None
     grad_feats, grad_points, grad_matrices, grad_weights = _backward(
         grad_out.contiguous(),
         feats,
@@ -81,7 +81,7 @@ def _backward_formula(ctx, grad_out, _grad_mask):
         want,
     )
     return (
-        list(grad_feats) if want[0] else None,
+        list(grad_feats) if want[0] else [None] * ctx.num_levels,
         grad_points if want[1] else None,
         grad_matrices if want[2] else None,
         None,

@@ -14,7 +14,7 @@ from torch.utils.cpp_extension import BuildExtension, CppExtension
 
 
 def _flags() -> tuple[list[str], list[str]]:
-    compile_args = ["-std=c++17", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wall"]
+    compile_args = ["-std=c++20", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wall"]
     link_args = ["-fopenmp"]
     if os.environ.get("DETR3D_DEBUG") == "1":
         compile_args += ["-O0", "-g"]

@@ -34,15 +34,15 @@ namespace {
 constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
 
 #define DETR3D_DEFINE_CHANNEL_LOOPS(T)                                                                       \
-  /* acc[c] += a * (t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3) */                                          \
+  /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3 */                                                \
   DETR3D_CLONES void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,    \
-                                     const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, \
-                                     T a, int64_t n) {                                                       \
-    for (int64_t i = 0; i < n; ++i) acc[i] += a * (t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3);      \
+                                     const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) { \
+    const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                                      \
+    for (int64_t i = 0; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;            \
   }                                                                                                          \
-  /* g[c] += (go[c] a) w */                                                                                  \
-  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T a, T w, int64_t n) {            \
-    for (int64_t i = 0; i < n; ++i) g[i] += (go[i] * a) * w;                                                 \
+  /* g[c] += go[c] w */                                                                                      \
+  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                 \
+    for (int64_t i = 0; i < n; ++i) g[i] += go[i] * w;                                                       \
   }                                                                                                          \
   /* out = sum_c go[c] (sample, d sample / d ix, d sample / d iy) */                                         \
   DETR3D_CLONES void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,       \
@@ -115,6 +115,7 @@ struct Geometry {
   std::vector<Tap<T>> taps;             // E * L
   std::vector<int64_t> bucket_start;    // B * N * L + 1
   std::vector<int64_t> tap_of;          // E * L: position in `taps` of entry e's tap on level l
+  std::vector<T> tap_weights;           // E * L * G * 4: coefficient times bilinear weight, per tap and group
   bool average = true;
 };
 
@@ -245,6 +246,17 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
     });
     for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) geo.tap_of[geo.taps[i].e * L + l] = i;
   }
+  geo.tap_weights.resize(E * L * G * 4);
+  for (int64_t k = 0; k < buckets; ++k) {
+    const int64_t l = k % L;
+    for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) {
+      const Tap<T>& t = geo.taps[i];
+      for (int64_t g = 0; g < G; ++g) {
+        const T a = geo.coef[(t.e * L + l) * G + g];
+        for (int j = 0; j < 4; ++j) geo.tap_weights[(i * G + g) * 4 + j] = a * t.w[j];
+      }
+    }
+  }
   return geo;
 }
 
@@ -257,14 +269,14 @@ std::vector<const T*> level_data(const SamplingProblem& pr) {
 
 // Bilinear sample of one plane at one tap, exactly as grid_sample sums it (taps outside are skipped).
 template <typename T>
-inline T sample_plane(const T* plane, const Tap<T>& t, int64_t sX, int64_t sY) {
+inline T sample_plane(const T* plane, const Tap<T>& t, const T* w, int64_t sX, int64_t sY) {
   const int64_t o = t.offset;
-  if (t.inside == 15u) return plane[o] * t.w[0] + plane[o + sX] * t.w[1] + plane[o + sY] * t.w[2] + plane[o + sY + sX] * t.w[3];
+  if (t.inside == 15u) return plane[o] * w[0] + plane[o + sX] * w[1] + plane[o + sY] * w[2] + plane[o + sY + sX] * w[3];
   T s = T(0);
-  if (t.inside & 1u) s += plane[o] * t.w[0];
-  if (t.inside & 2u) s += plane[o + sX] * t.w[1];
-  if (t.inside & 4u) s += plane[o + sY] * t.w[2];
-  if (t.inside & 8u) s += plane[o + sY + sX] * t.w[3];
+  if (t.inside & 1u) s += plane[o] * w[0];
+  if (t.inside & 2u) s += plane[o + sX] * w[1];
+  if (t.inside & 4u) s += plane[o + sY] * w[2];
+  if (t.inside & 8u) s += plane[o + sY + sX] * w[3];
   return s;
 }
 
@@ -301,11 +313,12 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
             // The next channel's plane has the same taps: fetch its lines while this plane is summed.
             const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
             const T* next = c + 1 < c_end ? plane + lv.sC : plane;
-            const T* coef = geo.coef.data() + c / group;
+            // Tap weights of this channel's group: taps[k] uses w[k * 4 * G .. + 4].
+            const T* w = geo.tap_weights.data() + (geo.bucket_start[bucket] * G + c / group) * 4;
             T* acc = out_bcq + (b * C + c) * Q;
-            for (const Tap<T>* t = first; t != last; ++t) {
+            for (const Tap<T>* t = first; t != last; ++t, w += 4 * G) {
               prefetch_tap(next, *t, lv.sY);
-              acc[t->q] += coef[(t->e * L + l) * G] * sample_plane(plane, *t, lv.sX, lv.sY);
+              acc[t->q] += sample_plane(plane, *t, w, lv.sX, lv.sY);
             }
           }
         }
@@ -337,7 +350,7 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Level& l
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                            T* out) {
-  const int64_t N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const std::vector<const T*> data = level_data<T>(pr);
   at::parallel_for(0, pr.B * pr.Q, 1, [&](int64_t begin, int64_t end) {
     const std::vector<T> zeros(C, T(0));
@@ -348,12 +361,12 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         const Entry<T>& en = geo.entries[e];
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
-          const Tap<T>& tap = geo.taps[geo.tap_of[e * L + l]];
-          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, tap, lv, zeros.data());
+          const int64_t k = geo.tap_of[e * L + l];
+          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data());
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;
-            accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, tap.w[0], tap.w[1],
-                            tap.w[2], tap.w[3], geo.coef[(e * L + l) * G + g], group);
+            accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0,
+                            geo.tap_weights.data() + (k * G + g) * 4, group);
           }
         }
       }
@@ -403,18 +416,20 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
   const bool want_feats = !grad_feats.empty(), want_sums = sums != nullptr;
   const std::vector<const T*> data = level_data<T>(pr);
   std::vector<T> partial(want_sums ? chunks * taps * 3 : 0, T(0));  // (chunk, tap, 3)
-  at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
+  // A task owns the planes of one channel chunk of one (b, n, l) bucket; chunk-major order spreads the
+  // heavy (large-level) tasks evenly over the threads' contiguous ranges.
+  at::parallel_for(0, chunks * B * N * L, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
-      const int64_t b = task / chunks, chunk = task % chunks;
+      const int64_t chunk = task / (B * N * L), bucket = task % (B * N * L);
+      const int64_t b = bucket / (N * L), n = bucket / L % N, l = bucket % L;
       T* part = want_sums ? partial.data() + chunk * taps * 3 : nullptr;
-      for (int64_t n = 0; n < N; ++n) {
-        for (int64_t l = 0; l < L; ++l) {
+      {
+        {
           const Level& lv = levels[l];
-          const int64_t bucket = (b * N + n) * L + l;
           const int64_t k_begin = geo.bucket_start[bucket], k_end = geo.bucket_start[bucket + 1];
           for (int64_t c = chunk * cs; c < (chunk + 1) * cs; ++c) {
             const T* go = go_bcq + (b * C + c) * Q;
-            const T* coef = geo.coef.data() + c / group;
+            const int64_t g = c / group;
             const int64_t base = b * lv.sB + n * lv.sN + c * lv.sC;
             const T* plane = data[l] + base;
             const T* next = c + 1 < (chunk + 1) * cs ? plane + lv.sC : plane;
@@ -434,9 +449,9 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
                 acc[2] += gq * ((v[2] - v[0]) * t.xe + (v[3] - v[1]) * t.xw);
               }
               if (want_feats) {
-                const T gv = gq * coef[(t.e * L + l) * G];
+                const T* w = geo.tap_weights.data() + (k * G + g) * 4;
                 for (int j = 0; j < 4; ++j) {
-                  if ((t.inside >> j) & 1u) gplane[o[j]] += gv * t.w[j];
+                  if ((t.inside >> j) & 1u) gplane[o[j]] += gq * w[j];
                 }
               }
             }
@@ -493,47 +508,44 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
 template <typename T>
 void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
                                   const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats) {
-  const int64_t B = pr.B, N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
-  // Tasks are image rows (b, n, l, y); row_first[l][(b * N + n) * (H_l + 2) + j] is the first position in
-  // the bucket whose y0 + 1 >= j, so the entries touching row y are [row_first[y], row_first[y + 2]).
-  std::vector<int64_t> task_start(L + 1, 0);
-  std::vector<std::vector<int64_t>> row_first(L);
-  for (int64_t l = 0; l < L; ++l) {
-    const int64_t H = levels[l].H;
-    task_start[l + 1] = task_start[l] + B * N * H;
-    row_first[l].resize(B * N * (H + 2));
-    for (int64_t bn = 0; bn < B * N; ++bn) {
-      const int64_t bucket = bn * L + l;
-      int64_t k = geo.bucket_start[bucket];
-      for (int64_t j = 0; j < H + 2; ++j) {
-        while (k < geo.bucket_start[bucket + 1] && geo.taps[k].y0 + 1 < j) ++k;
-        row_first[l][bn * (H + 2) + j] = k;
-      }
+  const int64_t B = pr.B, N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
+  // A task zeroes one image row (b, n, l, y) of the gradient and scatters the taps that fall on it. Tasks are
+  // numbered camera-major, (b, n) then level then row, so the threads' contiguous ranges get equal areas.
+  // row_first[(b * N + n) * L + l][j] is the first tap of the bucket with y0 + 1 >= j, so the taps touching
+  // row y are [row_first[y], row_first[y + 2]).
+  std::vector<int64_t> level_start(L + 1, 0);  // row offset of each level inside one camera's tasks
+  for (int64_t l = 0; l < L; ++l) level_start[l + 1] = level_start[l] + levels[l].H;
+  const int64_t rows_per_camera = level_start[L];
+  std::vector<std::vector<int64_t>> row_first(B * N * L);
+  for (int64_t bucket = 0; bucket < B * N * L; ++bucket) {
+    const int64_t H = levels[bucket % L].H;
+    std::vector<int64_t>& first = row_first[bucket];
+    first.resize(H + 2);
+    int64_t k = geo.bucket_start[bucket];
+    for (int64_t j = 0; j < H + 2; ++j) {
+      while (k < geo.bucket_start[bucket + 1] && geo.taps[k].y0 + 1 < j) ++k;
+      first[j] = k;
     }
   }
-  at::parallel_for(0, task_start[L], 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> go_scaled(C);
+  at::parallel_for(0, B * N * rows_per_camera, 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
-      const int64_t l = std::upper_bound(task_start.begin(), task_start.end(), task) - task_start.begin() - 1;
+      const int64_t bn = task / rows_per_camera, row = task % rows_per_camera;
+      const int64_t l = std::upper_bound(level_start.begin(), level_start.end(), row) - level_start.begin() - 1;
+      const int64_t y = row - level_start[l], b = bn / N, n = bn % N;
       const Level& lv = levels[l];
-      const int64_t local = task - task_start[l], bn = local / lv.H, y = local % lv.H;
-      const int64_t b = bn / N, n = bn % N;
       T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
       zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
-      const int64_t bucket = bn * L + l;
-      const int64_t* first = row_first[l].data() + bn * (lv.H + 2);
+      const std::vector<int64_t>& first = row_first[bn * L + l];
       for (int64_t k = first[y]; k < first[y + 2]; ++k) {
         const Tap<T>& t = geo.taps[k];
-        const int64_t e = t.e;
         const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
-        (void)bucket;
-        const T* go = go_bqc + (b * Q + geo.entries[e].q) * C;
+        const T* go = go_bqc + (b * pr.Q + t.q) * C;
         for (int j = top; j < top + 2; ++j) {
           if (!((t.inside >> j) & 1u)) continue;
           T* pix = grow + (t.x0 + (j - top)) * lv.sX;
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;
-            scatter_tap(pix + c0, go + c0, geo.coef[(e * L + l) * G + g], t.w[j], group);
+            scatter_tap(pix + c0, go + c0, geo.tap_weights[(k * G + g) * 4 + j], group);
           }
         }
       }

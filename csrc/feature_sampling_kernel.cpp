@@ -285,6 +285,13 @@ inline T sample_plane(const T* plane, const Tap<T>& t, const T* w, int64_t sX, i
 // ---------------------------------------------------------------------------------------------------------
 constexpr int64_t kPlaneChunk = 16;  // channels per plane-kernel task
 
+// Below this many multiply-adds an op runs on the calling thread: waking the pool would cost more.
+constexpr int64_t kMinParallelWork = int64_t{1} << 15;
+
+inline int64_t grain_for(int64_t tasks, int64_t work) {
+  return work < kMinParallelWork ? std::max<int64_t>(tasks, 1) : 1;
+}
+
 // Prefetch, into L2, the two cache lines a tap reads in the plane the walk visits next.
 template <typename T>
 inline void prefetch_tap(const T* next_plane, const Tap<T>& t, int64_t sY) {
@@ -298,7 +305,8 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
   const int64_t N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const int64_t chunks = (C + kPlaneChunk - 1) / kPlaneChunk;
   const std::vector<const T*> data = level_data<T>(pr);
-  at::parallel_for(0, pr.B * chunks, 1, [&](int64_t begin, int64_t end) {
+  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  at::parallel_for(0, pr.B * chunks, grain_for(pr.B * chunks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / chunks, c_begin = (task % chunks) * kPlaneChunk;
       const int64_t c_end = std::min(C, c_begin + kPlaneChunk);
@@ -352,7 +360,8 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
                            T* out) {
   const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const std::vector<const T*> data = level_data<T>(pr);
-  at::parallel_for(0, pr.B * pr.Q, 1, [&](int64_t begin, int64_t end) {
+  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     const std::vector<T> zeros(C, T(0));
     for (int64_t row = begin; row < end; ++row) {
       T* acc = out + row * C;
@@ -418,7 +427,10 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
   std::vector<T> partial(want_sums ? chunks * taps * 3 : 0, T(0));  // (chunk, tap, 3)
   // A task owns the planes of one channel chunk of one (b, n, l) bucket; chunk-major order spreads the
   // heavy (large-level) tasks evenly over the threads' contiguous ranges.
-  at::parallel_for(0, chunks * B * N * L, 1, [&](int64_t begin, int64_t end) {
+  int64_t work = taps * C;
+  for (const at::Tensor& f : pr.feats) work += want_feats ? f.numel() : 0;
+  const int64_t tasks = chunks * B * N * L;
+  at::parallel_for(0, tasks, grain_for(tasks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t chunk = task / (B * N * L), bucket = task % (B * N * L);
       const int64_t b = bucket / (N * L), n = bucket / L % N, l = bucket % L;
@@ -463,7 +475,7 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
   if (!want_sums) return;
   // Reduce the chunks of each group in chunk order (fixed, independent of the thread count).
   const int64_t per_group = group / cs;
-  at::parallel_for(0, taps, 64, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, taps, std::max<int64_t>(64, grain_for(taps, taps * chunks)), [&](int64_t begin, int64_t end) {
     for (int64_t k = begin; k < end; ++k) {
       const int64_t l = (std::upper_bound(geo.bucket_start.begin(), geo.bucket_start.end(), k) -
                          geo.bucket_start.begin() - 1) % L;
@@ -484,7 +496,8 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
                                  const Geometry<T>& geo, const T* go_bqc, TapSums<T>& sums) {
   const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const std::vector<const T*> data = level_data<T>(pr);
-  at::parallel_for(0, pr.B * pr.Q, 1, [&](int64_t begin, int64_t end) {
+  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     const std::vector<T> zeros(C, T(0));
     for (int64_t row = begin; row < end; ++row) {
       const T* go = go_bqc + row * C;
@@ -527,7 +540,10 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       first[j] = k;
     }
   }
-  at::parallel_for(0, B * N * rows_per_camera, 1, [&](int64_t begin, int64_t end) {
+  int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  for (const at::Tensor& f : pr.feats) work += f.numel();
+  const int64_t tasks = B * N * rows_per_camera;
+  at::parallel_for(0, tasks, grain_for(tasks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t bn = task / rows_per_camera, row = task % rows_per_camera;
       const int64_t l = std::upper_bound(level_start.begin(), level_start.end(), row) - level_start.begin() - 1;

@@ -29,11 +29,16 @@ class SamplingArgs:
     grouped_weights: bool  # the caller passed weights with a G axis
 
 
+def _finite(value: float) -> bool:
+    # Comparisons rather than math.isfinite, so that torch.compile can trace symbolic floats.
+    return -math.inf < value < math.inf
+
+
 def _positive_finite(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
     value = float(value)
-    if not (math.isfinite(value) and value > 0):
+    if not (_finite(value) and value > 0):
         raise ValueError(f"{name}: expected a positive finite number, got {value}")
     return value
 
@@ -59,7 +64,7 @@ def _pc_range(pc_range: object) -> tuple[float, ...] | None:
         )
     values = []
     for i, v in enumerate(pc_range):
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not _finite(float(v)):
             raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
         values.append(float(v))
     for axis, name in enumerate("xyz"):

@@ -15,7 +15,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <cstring>
+#include <cstdlib>
+#include <sys/mman.h>
+#include <string>
 
 #include "feature_sampling.h"
 
@@ -161,7 +163,8 @@ Tap<T> make_tap(const Entry<T>& e, int64_t index, const Level& lv) {
 }
 
 template <typename T>
-Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask) {
+Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask,
+                           bool sort_buckets) {
   const int64_t B = pr.B, Q = pr.Q, N = pr.N, P = pr.P, L = pr.L, G = pr.G;
   const T* points = pr.reference_points.data_ptr<T>();
   const T* matrices = pr.lidar2img.data_ptr<T>();
@@ -239,7 +242,7 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
     auto first = geo.taps.begin() + geo.bucket_start[k], last = geo.taps.begin() + geo.bucket_start[k + 1];
-    std::sort(first, last, [](const Tap<T>& a, const Tap<T>& b) {
+    if (sort_buckets) std::sort(first, last, [](const Tap<T>& a, const Tap<T>& b) {
       if (a.y0 != b.y0) return a.y0 < b.y0;
       if (a.x0 != b.x0) return a.x0 < b.x0;
       return a.e < b.e;
@@ -284,6 +287,7 @@ inline T sample_plane(const T* plane, const Tap<T>& t, const T* w, int64_t sX, i
 // Forward
 // ---------------------------------------------------------------------------------------------------------
 constexpr int64_t kPlaneChunk = 16;  // channels per plane-kernel task
+constexpr int64_t kPrefetchDistance = 2;  // channels-last: prefetch the taps this many steps ahead
 
 // Below this many multiply-adds an op runs on the calling thread: waking the pool would cost more.
 constexpr int64_t kMinParallelWork = int64_t{1} << 15;
@@ -355,6 +359,23 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Level& l
   return v;
 }
 
+// Prefetch the two pixel pairs (rows y0 and y0 + 1, columns x0 and x0 + 1) a channels-last tap reads.
+template <typename T>
+inline void prefetch_tap_vectors(const SamplingProblem& pr, const std::vector<Level>& levels,
+                                 const std::vector<const T*>& data, const Geometry<T>& geo, int64_t flat) {
+  const int64_t E = static_cast<int64_t>(geo.entries.size()), L = pr.L;
+  if (flat >= E * L) return;
+  const int64_t e = flat / L, l = flat % L;
+  const Entry<T>& en = geo.entries[e];
+  const Level& lv = levels[l];
+  const char* p = reinterpret_cast<const char*>(data[l] + en.b * lv.sB + en.n * lv.sN + geo.taps[geo.tap_of[flat]].offset);
+  const int64_t bytes = (lv.sX + pr.C) * static_cast<int64_t>(sizeof(T)), row = lv.sY * static_cast<int64_t>(sizeof(T));
+  for (int64_t i = 0; i < bytes; i += 64) {
+    __builtin_prefetch(p + i, 0, 3);
+    __builtin_prefetch(p + row + i, 0, 3);
+  }
+}
+
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                            T* out) {
@@ -371,6 +392,7 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
           const int64_t k = geo.tap_of[e * L + l];
+          prefetch_tap_vectors(pr, levels, data, geo, e * L + l + kPrefetchDistance);
           const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data());
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;
@@ -403,17 +425,30 @@ int64_t chunk_size(int64_t group) {
   return 1;
 }
 
-inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,
-                              int64_t vector) {
-  // Zero an H x W grid of `vector`-long contiguous runs at strides (sY, sX) elements.
-  char* p = static_cast<char*>(base);
-  if (sX == vector && sY == W * vector) {
-    std::memset(p, 0, static_cast<size_t>(H * W * vector * elem));
-    return;
+// A zero-filled tensor with the strides of `like` (dense). Large ones are fresh anonymous mappings, which the
+// kernel zeroes page by page on first touch: the backward then writes only the taps it scatters, while they
+// are in cache, and gradient pages no tap touches are never written (no separate zero pass over 100s of MB).
+// With THP_MEM_ALLOC_ENABLE=1 (PyTorch's own switch for its CPU allocator) they are backed by huge pages.
+at::Tensor fresh_zeros_like(const at::Tensor& like, const char* name) {
+  const size_t bytes = static_cast<size_t>(std::max<int64_t>(like.numel(), 1)) * like.element_size();
+  constexpr size_t kMapThreshold = size_t{1} << 20;
+  if (bytes < kMapThreshold) {
+    void* data = std::calloc(bytes, 1);
+    TORCH_CHECK(data != nullptr, "feature_sampling_backward: out of memory allocating the gradient of ", name,
+                " (", bytes, " bytes)");
+    return at::from_blob(data, like.sizes(), like.strides(), [](void* p) { std::free(p); }, like.options());
   }
-  for (int64_t y = 0; y < H; ++y) {
-    for (int64_t x = 0; x < W; ++x) std::memset(p + (y * sY + x * sX) * elem, 0, static_cast<size_t>(vector * elem));
-  }
+  void* data = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+  TORCH_CHECK(data != MAP_FAILED, "feature_sampling_backward: out of memory allocating the gradient of ", name,
+              " (", bytes, " bytes)");
+  static const bool huge_pages = [] {
+    const char* flag = std::getenv("THP_MEM_ALLOC_ENABLE");
+    return flag != nullptr && std::string(flag) == "1";
+  }();
+#ifdef MADV_HUGEPAGE
+  if (huge_pages) madvise(data, bytes, MADV_HUGEPAGE);
+#endif
+  return at::from_blob(data, like.sizes(), like.strides(), [bytes](void* p) { munmap(p, bytes); }, like.options());
 }
 
 template <typename T>
@@ -446,7 +481,6 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
             const T* plane = data[l] + base;
             const T* next = c + 1 < (chunk + 1) * cs ? plane + lv.sC : plane;
             T* gplane = want_feats ? grad_feats[l] + base : nullptr;
-            if (want_feats) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
             for (int64_t k = k_begin; k < k_end; ++k) {
               const Tap<T>& t = geo.taps[k];
               const T gq = go[t.q];
@@ -522,7 +556,7 @@ template <typename T>
 void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
                                   const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats) {
   const int64_t B = pr.B, N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
-  // A task zeroes one image row (b, n, l, y) of the gradient and scatters the taps that fall on it. Tasks are
+  // A task scatters the taps that fall on one image row (b, n, l, y) of the gradient. Tasks are
   // numbered camera-major, (b, n) then level then row, so the threads' contiguous ranges get equal areas.
   // row_first[(b * N + n) * L + l][j] is the first tap of the bucket with y0 + 1 >= j, so the taps touching
   // row y are [row_first[y], row_first[y + 2]).
@@ -550,7 +584,6 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const int64_t y = row - level_start[l], b = bn / N, n = bn % N;
       const Level& lv = levels[l];
       T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
-      zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
       const std::vector<int64_t>& first = row_first[bn * L + l];
       for (int64_t k = first[y]; k < first[y + 2]; ++k) {
         const Tap<T>& t = geo.taps[k];
@@ -623,14 +656,15 @@ template <typename T>
 SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& grad_out,
                                  const GradientRequest& req) {
   const std::vector<Level> levels = describe_levels(pr);
-  const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr);
+  const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr, /*sort_buckets=*/true);
   const int64_t E = static_cast<int64_t>(geo.entries.size());
   const bool want_sums = req.reference_points || req.lidar2img || req.weights;
   SamplingGradients out;
   std::vector<T*> grad_ptrs;
   if (req.feats) {
-    for (const at::Tensor& f : pr.feats) {
-      out.feats.push_back(at::empty_like(f, at::MemoryFormat::Preserve));  // every element written below
+    for (int64_t l = 0; l < pr.L; ++l) {
+      const std::string name = "feats[" + std::to_string(l) + "]";
+      out.feats.push_back(fresh_zeros_like(pr.feats[l], name.c_str()));
       grad_ptrs.push_back(out.feats.back().data_ptr<T>());
     }
   }
@@ -665,7 +699,8 @@ std::tuple<at::Tensor, at::Tensor> forward_typed(const SamplingProblem& pr) {
   const std::vector<Level> levels = describe_levels(pr);
   const auto opts = pr.reference_points.options();
   at::Tensor mask = at::empty({pr.B, pr.Q, pr.N, pr.P}, opts.dtype(at::kBool));
-  const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>());
+  // Only the plane walk needs each camera's taps in row order.
+  const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>(), !is_channels_last(pr));
   if (is_channels_last(pr)) {
     at::Tensor out = at::empty({pr.B, pr.Q, pr.C}, opts);
     forward_channels_last(pr, levels, geo, out.data_ptr<T>());

@@ -321,17 +321,32 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
           const int64_t bucket = (b * N + n) * L + l;
           const Tap<T>* first = geo.taps.data() + geo.bucket_start[bucket];
           const Tap<T>* last = geo.taps.data() + geo.bucket_start[bucket + 1];
-          for (int64_t c = c_begin; c < c_end; ++c) {
-            // The next channel's plane has the same taps: fetch its lines while this plane is summed.
+          // Four channels per walk over the taps: their planes share offsets and weights (same group when
+          // the group size allows) and give the core four independent gathers to overlap.
+          int64_t c = c_begin;
+          for (; c + 4 <= c_end && (group % 4 == 0 || G == 1); c += 4) {
             const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
-            const T* next = c + 1 < c_end ? plane + lv.sC : plane;
-            // Tap weights of this channel's group: taps[k] uses w[k * 4 * G .. + 4].
+            const int64_t sC = lv.sC;
+            const T* next = c + 8 <= c_end ? plane + 4 * sC : plane;
             const T* w = geo.tap_weights.data() + (geo.bucket_start[bucket] * G + c / group) * 4;
             T* acc = out_bcq + (b * C + c) * Q;
             for (const Tap<T>* t = first; t != last; ++t, w += 4 * G) {
-              prefetch_tap(next, *t, lv.sY);
-              acc[t->q] += sample_plane(plane, *t, w, lv.sX, lv.sY);
+              for (int j = 0; j < 4; ++j) prefetch_tap(next + j * sC, *t, lv.sY);
+              const T s0 = sample_plane(plane, *t, w, lv.sX, lv.sY);
+              const T s1 = sample_plane(plane + sC, *t, w, lv.sX, lv.sY);
+              const T s2 = sample_plane(plane + 2 * sC, *t, w, lv.sX, lv.sY);
+              const T s3 = sample_plane(plane + 3 * sC, *t, w, lv.sX, lv.sY);
+              acc[t->q] += s0;
+              acc[Q + t->q] += s1;
+              acc[2 * Q + t->q] += s2;
+              acc[3 * Q + t->q] += s3;
             }
+          }
+          for (; c < c_end; ++c) {
+            const T* plane = data[l] + b * lv.sB + n * lv.sN + c * lv.sC;
+            const T* w = geo.tap_weights.data() + (geo.bucket_start[bucket] * G + c / group) * 4;
+            T* acc = out_bcq + (b * C + c) * Q;
+            for (const Tap<T>* t = first; t != last; ++t, w += 4 * G) acc[t->q] += sample_plane(plane, *t, w, lv.sX, lv.sY);
           }
         }
       }

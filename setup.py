@@ -46,7 +46,7 @@ setup(
     extras_require={
         "nuscenes": ["nuscenes-devkit>=1.1.10", "numpy<2"],
         "viz": ["matplotlib"],
-        "test": ["pytest", "hypothesis", "ruff", "nuscenes-devkit>=1.1.10", "numpy<2"],
+        "test": ["pytest", "hypothesis", "ruff==0.17.7", "nuscenes-devkit>=1.1.10", "numpy<2"],
     },
     ext_modules=[
         CppExtension(

@@ -1,0 +1,800 @@
+"""Training and evaluation loops: optimiser and schedule, the resumable train loop, prediction and the metric.
+
+- `TrainConfig` / `ModelConfig`: plain dataclasses; checkpoints store them as dicts (``asdict``), so a
+  checkpoint loads with ``torch.load(..., weights_only=True)``.
+- `build_optimizer`: AdamW, the backbone's trainable parameters at ``lr * backbone_lr_mult``.
+- `lr_at` / `build_scheduler`: linear warm-up (mmcv style, from ``warmup_ratio``) times cosine annealing to
+  ``min_lr_ratio``, as a ``LambdaLR`` whose state is checkpointed.
+- `train`: the loop (DataLoader + collate, augmentation, forward, `SetCriterion` over all layers, backward,
+  gradient clipping, step). Resumable exactly: the sample order is a function of ``(seed, epoch)``, the
+  augmentation of ``(seed, step)``, and the global torch RNG (dropout) is saved in the checkpoint.
+- `predict`, `ground_truth`, `evaluate_model`: nuScenes result dicts and the metric of `detr3d.eval`,
+  per decoder layer (DETR3D Table 2) and on the camera-overlap subset (DETR3D Table 4) on request.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from detr3d.boxes import POST_CENTER_RANGE, boxes_to_result_dicts, decode_predictions
+from detr3d.data.synthetic import collate
+from detr3d.data.transforms import TrainAugmentation
+from detr3d.eval import evaluate, evaluate_subset
+from detr3d.loss import SetCriterion
+
+__all__ = [
+    "CheckpointError",
+    "ModelConfig",
+    "NonFiniteLossError",
+    "TrainConfig",
+    "build_model",
+    "build_optimizer",
+    "build_scheduler",
+    "cameras_seeing",
+    "evaluate_model",
+    "ground_truth",
+    "load_checkpoint",
+    "lr_at",
+    "predict",
+    "save_checkpoint",
+    "seconds_per_step",
+    "train",
+]
+
+CHECKPOINT_NAME = "last.pth"
+LOG_NAME = "log.jsonl"
+CHECKPOINT_FORMAT = "detr3d-train-v1"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, unreadable or not a detr3d training checkpoint; names the file."""
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Training met a NaN/inf loss or gradient norm; the last good checkpoint was left in place."""
+
+
+# ------------------------------------------------------------------------------------------------ configs
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (defaults: the original DETR3D config, except the step counts and batch size).
+
+    ``total_steps`` is the schedule length (the cosine ends there, training stops there);
+    ``warmup_steps`` linear warm-up from ``warmup_ratio * lr``; ``checkpoint_every`` writes last.pth every
+    so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps.
+    """
+
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    backbone_lr_mult: float = 0.1
+    grad_clip: float = 35.0
+    warmup_steps: int = 500
+    warmup_ratio: float = 1.0 / 3.0
+    total_steps: int = 10_000
+    min_lr_ratio: float = 1e-3
+    batch_size: int = 1
+    num_workers: int = 0
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    photometric: bool = True
+    grid_mask: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        positive = ("lr", "total_steps", "batch_size", "log_every", "checkpoint_every")
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        for name in ("weight_decay", "backbone_lr_mult", "warmup_steps", "num_workers", "seed"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
+        if not (isinstance(self.grad_clip, int | float) and self.grad_clip > 0):
+            raise ValueError(f"grad_clip: expected a positive number, got {self.grad_clip!r}")
+        if not 0.0 < self.warmup_ratio <= 1.0:
+            raise ValueError(f"warmup_ratio: expected a number in (0, 1], got {self.warmup_ratio!r}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio: expected a number in [0, 1], got {self.min_lr_ratio!r}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> TrainConfig:
+        """Inverse of ``asdict``; unknown keys are an error (a checkpoint from another version)."""
+        return _from_dict(cls, values)
+
+
+@dataclass
+class ModelConfig:
+    """Arguments of `detr3d.model.build_detr3d`, plus ``norm_eval`` of the backbone's BatchNorms.
+
+    The defaults are the paper's R50 setup (pretrained-weight style: frozen stem + layer1, frozen BN).
+    `ModelConfig.cpu_demo` is the configuration that learns from scratch on two CPU cores.
+    """
+
+    depth: int = 50
+    num_queries: int = 900
+    num_layers: int = 6
+    embed_dims: int = 256
+    num_points: int = 1
+    frozen_stages: int = 1
+    norm: str = "frozen"
+    norm_eval: bool = True
+    style: str = "pytorch"
+
+    @classmethod
+    def cpu_demo(cls, **overrides: Any) -> ModelConfig:
+        """ResNet-18 trained from scratch (no frozen stages, BatchNorm in train mode), 300 queries."""
+        values = dict(depth=18, num_queries=300, frozen_stages=-1, norm="batch", norm_eval=False)
+        values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> ModelConfig:
+        return _from_dict(cls, values)
+
+
+def _from_dict(cls: type, values: Mapping[str, Any]) -> Any:
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{cls.__name__}: expected a dict, got {type(values).__name__}")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {unknown}")
+    return cls(**dict(values))
+
+
+def build_model(config: ModelConfig | Mapping[str, Any]) -> nn.Module:
+    """The `Detr3D` of a `ModelConfig` (or its dict), in train mode."""
+    from detr3d.model import build_detr3d  # late import: the model is only needed here
+
+    cfg = config if isinstance(config, ModelConfig) else ModelConfig.from_dict(config)
+    kwargs = asdict(cfg)
+    norm_eval = kwargs.pop("norm_eval")
+    model = build_detr3d(**kwargs)
+    model.backbone.norm_eval = norm_eval
+    return model.train()
+
+
+# ------------------------------------------------------------------------------------ optimiser, schedule
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW over the trainable parameters: group "backbone" (``model.backbone``) at ``lr * backbone_lr_mult``,
+    group "rest" at ``lr``; weight decay on every parameter, as the original config."""
+    backbone = getattr(model, "backbone", None)
+    backbone_ids = {id(p) for p in backbone.parameters()} if backbone is not None else set()
+    params = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+    rest = [p for _, p in params if id(p) not in backbone_ids]
+    bb = [p for _, p in params if id(p) in backbone_ids]
+    groups = [{"params": rest, "lr": cfg.lr, "name": "rest"}]
+    if bb:
+        groups.append({"params": bb, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"})
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def _base_lr(group: Mapping[str, Any], cfg: TrainConfig) -> float:
+    return cfg.lr * (cfg.backbone_lr_mult if group.get("name") == "backbone" else 1.0)
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """The learning-rate multiplier at ``step`` (0-based; the lr of a group is its base lr times this).
+
+    Cosine annealing from 1 at step 0 to ``min_lr_ratio`` at ``total_steps`` (constant after), multiplied
+    during the first ``warmup_steps`` by mmcv's linear warm-up ``1 - (1 - step / warmup) (1 - warmup_ratio)``
+    (the original: 500 iterations from 1/3).
+    """
+    progress = min(max(step, 0), cfg.total_steps) / cfg.total_steps
+    factor = cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+    if step < cfg.warmup_steps:
+        factor *= 1.0 - (1.0 - step / cfg.warmup_steps) * (1.0 - cfg.warmup_ratio)
+    return factor
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """``LambdaLR`` with `lr_at`; step it once per optimiser step."""
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: lr_at(step, cfg))
+
+
+# ------------------------------------------------------------------------------------------- checkpoints
+
+
+def _write_payload(payload: dict[str, Any], f: Any) -> None:
+    """Serialise into an open binary file (a seam for the crash-safety test)."""
+    torch.save(payload, f)
+
+
+def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike) -> Path:
+    """Write ``payload`` to ``path`` atomically: a temp file in the same directory, fsync, ``os.replace``.
+
+    A crash at any point leaves either the previous file or the new one, never a partial file.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            _write_payload(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return path
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """A training checkpoint written by `train` (``weights_only=True``); `CheckpointError` naming the file
+    when it is missing, unreadable, or not such a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r}: no such file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, pickle errors, ... all mean "not usable"
+        raise CheckpointError(
+            f"checkpoint {str(path)!r}: cannot be read ({type(err).__name__}: {err})"
+        ) from err
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "model" not in ckpt:
+        raise CheckpointError(f"checkpoint {str(path)!r}: not a detr3d training checkpoint")
+    return ckpt
+
+
+def _dataset_info(dataset: Any) -> dict[str, Any]:
+    """What is needed to rebuild the dataset (plain values only)."""
+    info: dict[str, Any] = {"class": type(dataset).__name__}
+    for key in ("split", "image_scale", "num_samples", "seed", "samples_per_scene"):
+        value = getattr(dataset, key, None)
+        if isinstance(value, bool | int | float | str):
+            info[key] = value
+    return info
+
+
+# ------------------------------------------------------------------------------------------------- train
+
+
+def _mix(*parts: int) -> int:
+    """A 63-bit seed from integers (SeedSequence hashing: nearby inputs give unrelated seeds)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0]) >> 1
+
+
+class _SampleStream(torch.utils.data.Sampler[int]):
+    """Endless sample indices: epoch e is a permutation drawn from ``(seed, e)``; starts at sample ``start``."""
+
+    def __init__(self, num_samples: int, seed: int, start: int = 0) -> None:
+        self.num_samples, self.seed, self.start = num_samples, seed, start
+
+    def __iter__(self) -> Iterator[int]:
+        epoch, offset = divmod(self.start, self.num_samples)
+        while True:
+            gen = torch.Generator().manual_seed(_mix(self.seed, epoch, 0))
+            yield from torch.randperm(self.num_samples, generator=gen)[offset:].tolist()
+            epoch, offset = epoch + 1, 0
+
+    def __len__(self) -> int:  # pragma: no cover - endless; DataLoader does not need it
+        raise TypeError("an endless sampler has no length")
+
+
+def _targets(batch: dict[str, Any]) -> list[dict[str, torch.Tensor]]:
+    return [
+        {"gt_boxes": b, "gt_labels": lab}
+        for b, lab in zip(batch["gt_boxes"], batch["gt_labels"], strict=True)
+    ]
+
+
+class _JsonLog:
+    """Append-only JSON lines, flushed per line (NaN becomes null)."""
+
+    def __init__(self, path: Path) -> None:
+        self.file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed by train()
+
+    def write(self, record: dict[str, Any]) -> None:
+        self.file.write(json.dumps(_json_safe(record)) + "\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _json_safe(value: Any) -> Any:
+    """Recursively: NaN/inf -> None, numpy scalars/arrays and tensors -> Python values, tuples -> lists."""
+    if isinstance(value, Mapping):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, torch.Tensor | np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def train(
+    model: nn.Module,
+    dataset: torch.utils.data.Dataset,
+    cfg: TrainConfig,
+    out_dir: str | os.PathLike,
+    resume: bool = False,
+    time_budget_s: float | None = None,
+    callback: Callable[[dict[str, Any]], Any] | None = None,
+    *,
+    model_config: ModelConfig | Mapping[str, Any] | None = None,
+    augmentation: TrainAugmentation | None = None,
+    criterion: nn.Module | None = None,
+) -> dict[str, Any]:
+    """Train ``model`` on ``dataset`` up to ``cfg.total_steps`` optimiser steps; returns a summary dict.
+
+    Writes ``out_dir/last.pth`` (model, optimizer, scheduler, step, configs, RNG state; atomically) every
+    ``cfg.checkpoint_every`` steps and when stopping, and ``out_dir/log.jsonl``. ``resume=True`` continues
+    from ``out_dir/last.pth`` (parameters, optimiser, scheduler, step, RNG), giving the same parameters as an
+    uninterrupted run. ``time_budget_s`` stops (and saves) before a step that would end past the budget;
+    the budget counts this call's training loop only (not the callback, not earlier runs). ``callback(info)`` runs after every step
+    with ``info`` = step, loss, lr, samples_seen, train_s, model; a truthy return stops (and saves).
+    ``model_config`` is stored in the checkpoint so `evaluate`/`predict` can rebuild the model;
+    ``augmentation`` defaults to `TrainAugmentation.default` with ``cfg.photometric``/``cfg.grid_mask``.
+
+    Raises `NonFiniteLossError` on a NaN/inf loss or gradient norm, before any parameter changes and
+    without touching last.pth. Returns step, reason ("completed", "time_budget", "callback"), checkpoint,
+    loss, samples_per_s, train_s.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / CHECKPOINT_NAME
+    if isinstance(model_config, ModelConfig):
+        model_config = asdict(model_config)
+    augment = augmentation or TrainAugmentation.default(cfg.photometric, cfg.grid_mask)
+    criterion = criterion if criterion is not None else SetCriterion()
+    optimizer = build_optimizer(model, cfg)
+    scheduler = build_scheduler(optimizer, cfg)
+    step, train_s, samples_seen = 0, 0.0, 0
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        try:
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            scheduler.load_state_dict(ckpt["scheduler"])
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise CheckpointError(
+                f"checkpoint {str(ckpt_path)!r}: does not fit this model/config ({err})"
+            ) from err
+        step, train_s = int(ckpt["step"]), float(ckpt.get("train_s", 0.0))
+        # The schedule of *this* cfg at the resumed step (identical to the stored lr when cfg is unchanged).
+        scheduler.base_lrs = [_base_lr(group, cfg) for group in optimizer.param_groups]
+        for group, base_lr in zip(optimizer.param_groups, scheduler.base_lrs, strict=True):
+            group["initial_lr"] = base_lr
+            group["lr"] = base_lr * lr_at(step, cfg)
+        scheduler._last_lr = [group["lr"] for group in optimizer.param_groups]
+        samples_seen = int(ckpt.get("samples_seen", step * cfg.batch_size))
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        if model_config is None:
+            model_config = ckpt.get("model_config")
+    last_saved = step if resume else None
+
+    def checkpoint() -> None:
+        nonlocal last_saved
+        payload = {
+            "format": CHECKPOINT_FORMAT,
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "step": step,
+            "samples_seen": samples_seen,
+            "train_s": train_s,
+            "train_config": asdict(cfg),
+            "model_config": dict(model_config) if model_config is not None else None,
+            "dataset": _dataset_info(dataset),
+            "rng": {"torch": torch.get_rng_state()},
+        }
+        save_checkpoint(payload, ckpt_path)
+        last_saved = step
+
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=_SampleStream(len(dataset), cfg.seed, samples_seen),
+        collate_fn=collate,
+        num_workers=cfg.num_workers,
+        generator=torch.Generator().manual_seed(_mix(cfg.seed, 1)),
+    )
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    log = _JsonLog(out / LOG_NAME)
+    log.write(
+        {
+            "event": "resume" if resume else "start",
+            "step": step,
+            "time": time.time(),
+            "train_config": asdict(cfg),
+            "model_config": model_config,
+        }
+    )
+    bar = tqdm(total=cfg.total_steps, initial=step, disable=not cfg.progress, dynamic_ncols=True, unit="step")
+    reason, loss_value, window_samples, window_s, step_s = "completed", math.nan, 0, 0.0, None
+    session_s = 0.0  # training time of this call (the budget); train_s also counts resumed-from runs
+    model.train()
+    batches = iter(loader)
+    try:
+        while step < cfg.total_steps:
+            if time_budget_s is not None and session_s + (step_s or 0.0) > time_budget_s:
+                reason = "time_budget"
+                break
+            t0 = time.perf_counter()
+            batch = next(batches)
+            batch = augment(batch, torch.Generator().manual_seed(_mix(cfg.seed, step, 2)))
+            outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+            bad = [
+                f"{key}.{i}"
+                for i, o in enumerate(outputs)
+                for key in ("cls_logits", "box_code")
+                if not bool(torch.isfinite(o[key].detach()).all())
+            ]
+            if bad:  # checked here: the Hungarian matcher would fail on NaN costs with a less clear error
+                raise NonFiniteLossError(
+                    _nan_message("model output", math.nan, step, bad, ckpt_path, last_saved)
+                )
+            losses = criterion(outputs, _targets(batch))
+            loss = losses["loss"]
+            loss_value = float(loss.detach())
+            if not math.isfinite(loss_value):
+                raise NonFiniteLossError(
+                    _nan_message("loss", loss_value, step, losses, ckpt_path, last_saved)
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            if not math.isfinite(grad_norm):
+                raise NonFiniteLossError(
+                    _nan_message("gradient norm", grad_norm, step, losses, ckpt_path, last_saved)
+                )
+            lr = optimizer.param_groups[0]["lr"]
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            n = len(batch["gt_boxes"])
+            samples_seen += n
+            step_s = time.perf_counter() - t0
+            train_s += step_s
+            session_s += step_s
+            window_samples, window_s = window_samples + n, window_s + step_s
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_value:.3f}", lr=f"{lr:.2e}", sps=f"{n / step_s:.2f}")
+            if step % cfg.log_every == 0 or step == cfg.total_steps:
+                last = len(outputs) - 1
+                log.write(
+                    {
+                        "event": "train",
+                        "step": step,
+                        "loss": loss_value,
+                        "loss_cls": float(losses[f"loss_cls.{last}"].detach()),
+                        "loss_bbox": float(losses[f"loss_bbox.{last}"].detach()),
+                        "lr": lr,
+                        "grad_norm": grad_norm,
+                        "samples_per_s": window_samples / max(window_s, 1e-9),
+                        "samples_seen": samples_seen,
+                        "train_s": train_s,
+                        "time": time.time(),
+                    }
+                )
+                window_samples, window_s = 0, 0.0
+            if step % cfg.checkpoint_every == 0:
+                checkpoint()
+            if callback is not None:
+                info = {
+                    "step": step,
+                    "loss": loss_value,
+                    "lr": lr,
+                    "samples_seen": samples_seen,
+                    "train_s": train_s,
+                    "model": model,
+                }
+                if callback(info):
+                    reason = "callback"
+                    break
+        if last_saved != step:
+            checkpoint()
+        log.write({"event": "stop", "reason": reason, "step": step, "train_s": train_s, "time": time.time()})
+    except NonFiniteLossError as err:
+        log.write({"event": "error", "step": step, "message": str(err), "time": time.time()})
+        raise
+    finally:
+        bar.close()
+        log.close()
+        del batches
+    return {
+        "step": step,
+        "reason": reason,
+        "checkpoint": str(ckpt_path),
+        "loss": loss_value,
+        "samples_seen": samples_seen,
+        "train_s": train_s,
+        "samples_per_s": samples_seen / train_s if train_s > 0 else math.nan,
+    }
+
+
+def seconds_per_step(model: nn.Module, dataset: Any, batch_size: int = 1, steps: int = 3) -> float:
+    """Estimated wall time of one training step: the median of ``steps`` forward + backward passes on a copy
+    of the model (after one warm-up pass), plus 5% for the optimiser step, data and augmentation. Used to
+    fit a schedule (``total_steps``) into a time budget."""
+    probe = copy.deepcopy(model).train()
+    criterion = SetCriterion()
+    batch = collate([dataset[i % len(dataset)] for i in range(batch_size)])
+    times = []
+    for _ in range(steps + 1):
+        t0 = time.perf_counter()
+        outputs = probe(batch["images"], batch["lidar2img"], batch["image_size"])
+        criterion(outputs, _targets(batch))["loss"].backward()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:])) * 1.05
+
+
+def _nan_message(
+    what: str, value: float, step: int, where: dict | list, path: Path, saved: int | None
+) -> str:
+    """The error text: what went non-finite, where, and which checkpoint is left."""
+    bad = (
+        list(where)
+        if isinstance(where, list)
+        else [k for k, v in where.items() if not math.isfinite(float(v.detach()))]
+    )
+    if saved is not None:
+        kept = f"the last good checkpoint {str(path)!r} (step {saved}) was kept"
+    else:
+        kept = "no checkpoint had been written yet"
+    detail = f" in {', '.join(bad[:6])}" if bad else ""
+    return (
+        f"training stopped: non-finite {what} ({value}) at step {step}{detail}; {kept}. "
+        "Lower the learning rate or check the data."
+    )
+
+
+# ------------------------------------------------------------------------------------------- inference
+
+
+def _lidar2global(meta: Mapping[str, Any]) -> np.ndarray | None:
+    if "ego2global" not in meta or "lidar2ego" not in meta:
+        return None
+    return np.asarray(meta["ego2global"], dtype=np.float64) @ np.asarray(meta["lidar2ego"], dtype=np.float64)
+
+
+def _ego_position(meta: Mapping[str, Any], frame: str) -> list[float]:
+    """The ego (vehicle) origin in the result frame: what the metric measures class ranges from."""
+    if frame == "global":
+        return np.asarray(meta["ego2global"], dtype=np.float64)[:3, 3].tolist()
+    lidar2ego = np.asarray(meta.get("lidar2ego", np.eye(4)), dtype=np.float64)
+    return (-lidar2ego[:3, :3].T @ lidar2ego[:3, 3]).tolist()
+
+
+def _check_frame(frame: str) -> None:
+    if frame not in ("lidar", "global"):
+        raise ValueError(f"frame: expected 'lidar' or 'global', got {frame!r}")
+
+
+def _to_dicts(
+    det: Mapping[str, torch.Tensor], meta: Mapping[str, Any], frame: str, ego_translation: bool
+) -> list[dict[str, Any]]:
+    token = meta["sample_token"]
+    if frame == "global":
+        transform = _lidar2global(meta)
+        if transform is None:
+            raise ValueError(f"sample {token!r}: frame='global' needs meta 'lidar2ego' and 'ego2global'")
+    else:
+        transform = None
+    dicts = boxes_to_result_dicts(det["boxes"], det["scores"], det["labels"], transform, sample_token=token)
+    if ego_translation:
+        ego = _ego_position(meta, frame)
+        for d in dicts:
+            d["ego_translation"] = ego
+    return dicts
+
+
+def _loader(dataset: Any, batch_size: int, num_workers: int) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=num_workers
+    )
+
+
+@torch.no_grad()
+def _infer(
+    model: nn.Module,
+    dataset: Any,
+    batch_size: int,
+    max_num: int,
+    all_layers: bool,
+    num_workers: int,
+    progress: bool,
+    post_center_range: Sequence[float] | None,
+) -> Iterator[tuple[dict[str, Any], list[dict[str, torch.Tensor]], dict[str, Any]]]:
+    """Per sample: (meta, decoded detections per layer (last only unless all_layers), sample extras)."""
+    was_training = model.training
+    model.eval()
+    try:
+        for batch in tqdm(_loader(dataset, batch_size, num_workers), disable=not progress, desc="inference"):
+            outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+            chosen = outputs if all_layers else outputs[-1:]
+            per_layer = [
+                decode_predictions(o["cls_logits"], o["box_code"], max_num, None, post_center_range)
+                for o in chosen
+            ]
+            for b, meta in enumerate(batch["meta"]):
+                extras = {
+                    "gt_boxes": batch["gt_boxes"][b],
+                    "gt_labels": batch["gt_labels"][b],
+                    "gt_attributes": batch["gt_attributes"][b],
+                    "lidar2img": batch["lidar2img"][b],
+                    "image_size": batch["image_size"],
+                }
+                yield meta, [layer[b] for layer in per_layer], extras
+    finally:
+        model.train(was_training)
+
+
+def predict(
+    model: nn.Module,
+    dataset: Any,
+    batch_size: int = 1,
+    *,
+    frame: str = "lidar",
+    max_num: int = 300,
+    ego_translation: bool | None = None,
+    num_workers: int = 0,
+    progress: bool = False,
+) -> dict[str, list[dict[str, Any]]]:
+    """``{sample_token: [result dict]}`` of the last decoder layer (NMS-free decode, top ``max_num``).
+
+    ``frame="lidar"``: boxes in the LIDAR_TOP frame, with ``ego_translation`` (the ego origin in that frame)
+    for `detr3d.eval.evaluate`; ``frame="global"``: converted with meta ``ego2global @ lidar2ego`` for
+    nuScenes submission files (no ``ego_translation`` unless asked: the devkit computes its own).
+    """
+    _check_frame(frame)
+    with_ego = (frame == "lidar") if ego_translation is None else ego_translation
+    results = {}
+    for meta, dets, _ in _infer(
+        model, dataset, batch_size, max_num, False, num_workers, progress, POST_CENTER_RANGE
+    ):
+        results[meta["sample_token"]] = _to_dicts(dets[-1], meta, frame, with_ego)
+    return results
+
+
+def _gt_dicts(
+    boxes: torch.Tensor, labels: torch.Tensor, attributes: torch.Tensor, meta: Mapping[str, Any], frame: str
+) -> list[dict[str, Any]]:
+    """Ground-truth result dicts of one sample, with num_pts / num_cams_visible when meta has them."""
+    token = meta["sample_token"]
+    transform = _lidar2global(meta) if frame == "global" else None
+    if frame == "global" and transform is None:
+        raise ValueError(f"sample {token!r}: frame='global' needs meta 'lidar2ego' and 'ego2global'")
+    dicts = boxes_to_result_dicts(
+        boxes, torch.zeros(len(boxes)), labels, transform, attributes=attributes, sample_token=token
+    )
+    ego = _ego_position(meta, frame)
+    extra = {key: np.asarray(meta[key]).tolist() for key in ("num_pts", "num_cams_visible") if key in meta}
+    for i, d in enumerate(dicts):
+        del d["detection_score"]
+        d["ego_translation"] = ego
+        for key, values in extra.items():
+            d[key] = int(values[i])
+    return dicts
+
+
+def ground_truth(dataset: Any, frame: str = "lidar") -> dict[str, list[dict[str, Any]]]:
+    """``{sample_token: [result dict]}`` of the dataset's gt boxes, with ``num_pts`` (the metric drops boxes
+    with 0), ``num_cams_visible`` when the sample's meta has them, and ``ego_translation`` in ``frame``.
+
+    Iterates the full samples (the pixel counts come from rendering); use the gt that `evaluate_model`
+    collects on its inference pass to avoid a second pass.
+    """
+    _check_frame(frame)
+    out = {}
+    for i in range(len(dataset)):
+        s = dataset[i]
+        out[s["meta"]["sample_token"]] = _gt_dicts(
+            s["gt_boxes"], s["gt_labels"], s["gt_attributes"], s["meta"], frame
+        )
+    return out
+
+
+def cameras_seeing(
+    centres: np.ndarray | torch.Tensor,
+    lidar2img: np.ndarray | torch.Tensor,
+    image_size: Sequence[int],
+    eps: float = 1e-5,
+) -> np.ndarray:
+    """(K,) how many cameras see each lidar-frame centre ``(K, 3)``: depth > eps and the projection inside
+    the ``image_size`` (h, w) picture of ``lidar2img`` ``(N, 4, 4)``."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    mats = np.asarray(lidar2img, dtype=np.float64)
+    homo = np.concatenate([c, np.ones((len(c), 1))], axis=1)
+    proj = np.einsum("nij,kj->nki", mats, homo)  # (N, K, 4)
+    depth = proj[..., 2]
+    safe = np.where(depth > eps, depth, 1.0)
+    u, v = proj[..., 0] / safe, proj[..., 1] / safe
+    h, w = image_size
+    inside = (depth > eps) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return inside.sum(axis=0)
+
+
+def evaluate_model(
+    model: nn.Module,
+    dataset: Any,
+    batch_size: int = 1,
+    *,
+    per_layer: bool = False,
+    overlap: bool = False,
+    overlap_gt: str = "auto",
+    max_num: int = 300,
+    num_workers: int = 0,
+    progress: bool = False,
+    eval_kwargs: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The nuScenes metric (`detr3d.eval.evaluate`, lidar frame) of the last decoder layer on ``dataset``.
+
+    One inference pass; the ground truth comes from the same samples. Extra keys:
+    ``per_layer`` (when asked): a list of metric dicts, one per decoder layer (DETR3D Table 2);
+    ``overlap`` (when asked): the metric on boxes whose centres at least 2 cameras see (DETR3D Table 4).
+    Predictions qualify by projecting their centres with the sample's lidar2img into the unpadded image;
+    ground truth by meta ``num_cams_visible >= 2`` (cameras with visible pixels of the box) when
+    ``overlap_gt="auto"`` and the meta has it, else (or with ``overlap_gt="centre"``) by the same
+    projection. Also ``num_samples``.
+    """
+    if overlap_gt not in ("auto", "centre"):
+        raise ValueError(f"overlap_gt: expected 'auto' or 'centre', got {overlap_gt!r}")
+    kwargs = dict(eval_kwargs or {})
+    gt: dict[str, list] = {}
+    layers: list[dict[str, list]] = []
+    for meta, dets, extras in _infer(
+        model, dataset, batch_size, max_num, per_layer, num_workers, progress, POST_CENTER_RANGE
+    ):
+        token = meta["sample_token"]
+        gt[token] = _gt_dicts(extras["gt_boxes"], extras["gt_labels"], extras["gt_attributes"], meta, "lidar")
+        if not layers:
+            layers = [{} for _ in dets]
+        for i, det in enumerate(dets):
+            layers[i][token] = _to_dicts(det, meta, "lidar", True)
+        if overlap:  # centre visibility, vectorised per sample, kept on the dicts for the subset filter
+            size = tuple(meta.get("image_size_unpadded", extras["image_size"]))
+            for dicts, boxes in ((gt[token], extras["gt_boxes"]), (layers[-1][token], dets[-1]["boxes"])):
+                counts = cameras_seeing(np.asarray(boxes)[:, :3], extras["lidar2img"], size)
+                for d, count in zip(dicts, counts.tolist(), strict=True):
+                    d["num_cams_centre"] = count
+    result = evaluate(gt, layers[-1], **kwargs)
+    result["num_samples"] = len(gt)
+    if per_layer:
+        result["per_layer"] = [evaluate(gt, preds, **kwargs) for preds in layers]
+    if overlap:
+
+        def gt_keep(token: str, box: Mapping) -> bool:
+            if overlap_gt == "auto" and "num_cams_visible" in box:
+                return box["num_cams_visible"] >= 2
+            return box["num_cams_centre"] >= 2
+
+        def pred_keep(token: str, box: Mapping) -> bool:
+            return box["num_cams_centre"] >= 2
+
+        result["overlap"] = evaluate_subset(gt, layers[-1], gt_keep, pred_keep, **kwargs)
+    return result

@@ -15,9 +15,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <cstdlib>
-#include <sys/mman.h>
-#include <string>
+#include <cstring>
 
 #include "feature_sampling.h"
 
@@ -440,30 +438,17 @@ int64_t chunk_size(int64_t group) {
   return 1;
 }
 
-// A zero-filled tensor with the strides of `like` (dense). Large ones are fresh anonymous mappings, which the
-// kernel zeroes page by page on first touch: the backward then writes only the taps it scatters, while they
-// are in cache, and gradient pages no tap touches are never written (no separate zero pass over 100s of MB).
-// With THP_MEM_ALLOC_ENABLE=1 (PyTorch's own switch for its CPU allocator) they are backed by huge pages.
-at::Tensor fresh_zeros_like(const at::Tensor& like, const char* name) {
-  const size_t bytes = static_cast<size_t>(std::max<int64_t>(like.numel(), 1)) * like.element_size();
-  constexpr size_t kMapThreshold = size_t{1} << 20;
-  if (bytes < kMapThreshold) {
-    void* data = std::calloc(bytes, 1);
-    TORCH_CHECK(data != nullptr, "feature_sampling_backward: out of memory allocating the gradient of ", name,
-                " (", bytes, " bytes)");
-    return at::from_blob(data, like.sizes(), like.strides(), [](void* p) { std::free(p); }, like.options());
+inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,
+                              int64_t vector) {
+  // Zero an H x W grid of `vector`-long contiguous runs at strides (sY, sX) elements.
+  char* p = static_cast<char*>(base);
+  if (sX == vector && sY == W * vector) {
+    std::memset(p, 0, static_cast<size_t>(H * W * vector * elem));
+    return;
   }
-  void* data = mmap(nullptr, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-  TORCH_CHECK(data != MAP_FAILED, "feature_sampling_backward: out of memory allocating the gradient of ", name,
-              " (", bytes, " bytes)");
-  static const bool huge_pages = [] {
-    const char* flag = std::getenv("THP_MEM_ALLOC_ENABLE");
-    return flag != nullptr && std::string(flag) == "1";
-  }();
-#ifdef MADV_HUGEPAGE
-  if (huge_pages) madvise(data, bytes, MADV_HUGEPAGE);
-#endif
-  return at::from_blob(data, like.sizes(), like.strides(), [bytes](void* p) { munmap(p, bytes); }, like.options());
+  for (int64_t y = 0; y < H; ++y) {
+    for (int64_t x = 0; x < W; ++x) std::memset(p + (y * sY + x * sX) * elem, 0, static_cast<size_t>(vector * elem));
+  }
 }
 
 template <typename T>
@@ -496,6 +481,8 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
             const T* plane = data[l] + base;
             const T* next = c + 1 < (chunk + 1) * cs ? plane + lv.sC : plane;
             T* gplane = want_feats ? grad_feats[l] + base : nullptr;
+            // Each gradient plane is zeroed right before its taps are scattered, while it is in cache.
+            if (want_feats) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
             for (int64_t k = k_begin; k < k_end; ++k) {
               const Tap<T>& t = geo.taps[k];
               const T gq = go[t.q];
@@ -571,7 +558,7 @@ template <typename T>
 void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
                                   const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats) {
   const int64_t B = pr.B, N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
-  // A task scatters the taps that fall on one image row (b, n, l, y) of the gradient. Tasks are
+  // A task zeroes one image row (b, n, l, y) of the gradient and scatters the taps that fall on it. Tasks are
   // numbered camera-major, (b, n) then level then row, so the threads' contiguous ranges get equal areas.
   // row_first[(b * N + n) * L + l][j] is the first tap of the bucket with y0 + 1 >= j, so the taps touching
   // row y are [row_first[y], row_first[y + 2]).
@@ -599,6 +586,7 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const int64_t y = row - level_start[l], b = bn / N, n = bn % N;
       const Level& lv = levels[l];
       T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
+      zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
       const std::vector<int64_t>& first = row_first[bn * L + l];
       for (int64_t k = first[y]; k < first[y + 2]; ++k) {
         const Tap<T>& t = geo.taps[k];
@@ -677,9 +665,8 @@ SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& gr
   SamplingGradients out;
   std::vector<T*> grad_ptrs;
   if (req.feats) {
-    for (int64_t l = 0; l < pr.L; ++l) {
-      const std::string name = "feats[" + std::to_string(l) + "]";
-      out.feats.push_back(fresh_zeros_like(pr.feats[l], name.c_str()));
+    for (const at::Tensor& f : pr.feats) {
+      out.feats.push_back(at::empty_like(f, at::MemoryFormat::Preserve));  // every element written below
       grad_ptrs.push_back(out.feats.back().data_ptr<T>());
     }
   }

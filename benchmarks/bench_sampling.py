@@ -276,7 +276,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     print()
 
-    print(f"== scaling ({nthreads} threads, forward+backward, nchw): time per valid tap")
+    # One thread: per-tap costs are then not blurred by the thread pool's scheduling on a shared machine.
+    torch.set_num_threads(1)
+    nthreads = 1
+    print("== scaling (1 thread, nchw; f+b with frozen features): time per valid tap")
     queries = [100, 900] if args.quick else [30, 100, 300, 600, 900, 1200, 1500]
     points = [1] if args.quick else [1, 4, 8]
     print(
@@ -304,7 +307,7 @@ def main(argv: list[str] | None = None) -> None:
     print()
 
     print("== peak resident memory of one forward+backward (fresh process each)")
-    for layout in layouts:
+    for layout in layouts[:1] if args.quick else layouts:
         cfg = Config(layout=layout)
         mem = {which: peak_memory(which, cfg) for which in ("op", "chain")}
         print(

@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from detr3d import nuscenes_cli
 from detr3d.data.synthetic import DEFAULT_NUM_SAMPLES, SyntheticNuScenes
 from detr3d.engine import (
     CheckpointError,
@@ -89,6 +90,15 @@ def _dataset(split: str, num_samples: int | None, image_scale: float, seed: int)
     return SyntheticNuScenes(split, num_samples=num_samples, image_scale=image_scale, seed=seed)
 
 
+def _dataset_of(
+    args: argparse.Namespace, split: str, num_samples: int | None, image_scale: float | None, seed: int
+) -> Any:
+    """The embedded dataset, or with ``--data nuscenes`` the nuScenes root's split (image_scale None: as stored)."""
+    if getattr(args, "data", "synthetic") == "nuscenes":
+        return nuscenes_cli.dataset_from_args(args, split, image_scale)
+    return _dataset(split, num_samples, image_scale or DEFAULT_IMAGE_SCALE, seed)
+
+
 def _model_from_checkpoint(path: str) -> tuple[torch.nn.Module, dict[str, Any]]:
     ckpt = load_checkpoint(path)
     if not ckpt.get("model_config"):
@@ -107,7 +117,9 @@ def _eval_dataset(args: argparse.Namespace, ckpt: dict[str, Any]) -> SyntheticNu
     info = ckpt.get("dataset") or {}
     scale = args.image_scale if args.image_scale is not None else info.get("image_scale", DEFAULT_IMAGE_SCALE)
     seed = args.seed if args.seed is not None else info.get("seed", 0)
-    return _dataset(args.split, args.num_samples, scale, seed)
+    if getattr(args, "data", "synthetic") == "nuscenes":
+        scale = args.image_scale if args.image_scale is not None else info.get("image_scale")
+    return _dataset_of(args, args.split, args.num_samples, scale, seed)
 
 
 def _summary_line(result: dict[str, Any]) -> str:
@@ -172,6 +184,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="total optimiser steps (the schedule length; default 2000)")
     p.add_argument("--time-budget", type=float, help="stop (and save) after this many seconds of training")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pth (its model and config)")
+    p.add_argument(
+        "--split",
+        help="training split (embedded data: train; nuScenes: an official split, default mini_train)",
+    )
     _add_model_args(p)
     _add_train_args(p)
     _add_threads(p)
@@ -179,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
     for name, text in (("evaluate", "the nuScenes metric of a checkpoint"), ("predict", "a submission file")):
         p = sub.add_parser(name, help=text)
         p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo")
-        p.add_argument("--split", default="val", choices=("train", "val"))
+        p.add_argument("--split", default="val", help="train/val (embedded) or an official nuScenes split")
         p.add_argument("--num-samples", type=int, help="samples of the split (default: all)")
         p.add_argument("--image-scale", type=float, help="default: the checkpoint's training scale")
         p.add_argument("--seed", type=int, help="dataset seed (default: the checkpoint's)")
@@ -209,6 +225,9 @@ def _parser() -> argparse.ArgumentParser:
     _add_model_args(p)
     _add_train_args(p)
     _add_threads(p)
+    nuscenes_cli.add_subcommands(sub)
+    for name in ("train", "evaluate", "predict"):
+        nuscenes_cli.add_dataset_args(sub.choices[name])  # --data/--root/--version/--normalization
     return parser
 
 
@@ -289,7 +308,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         # The CLI's model is trained from scratch: the backbone gets the full learning rate by default.
         cfg = _train_config(args, {"checkpoint_every": 200, "backbone_lr_mult": 1.0}, args.steps or 2000)
         scale, num_samples = args.image_scale or DEFAULT_IMAGE_SCALE, args.num_samples
-    dataset = _dataset("train", num_samples, scale, cfg.seed)
+    nuscenes = getattr(args, "data", "synthetic") == "nuscenes"
+    split = args.split or ("mini_train" if nuscenes else "train")
+    dataset = _dataset_of(args, split, num_samples, args.image_scale if nuscenes else scale, cfg.seed)
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
     summary = train(
@@ -332,7 +353,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     model, ckpt = _model_from_checkpoint(args.checkpoint)
     dataset = _eval_dataset(args, ckpt)
     results = predict(model, dataset, args.batch_size, frame=args.frame, max_num=args.max_num, progress=True)
-    _write_json(Path(args.output), {"meta": dict(SUBMISSION_META), "results": results})
+    if getattr(args, "data", "synthetic") == "nuscenes":
+        nuscenes_cli.write_submission(results, args.output, sample_tokens=dataset.sample_tokens)
+    else:
+        _write_json(Path(args.output), {"meta": dict(SUBMISSION_META), "results": results})
     print(f"{sum(len(v) for v in results.values())} boxes of {len(results)} samples written to {args.output}")
     return 0
 
@@ -372,12 +396,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"train": _cmd_train, "evaluate": _cmd_evaluate, "predict": _cmd_predict, "demo": _cmd_demo}
+_COMMANDS.update(nuscenes_cli.COMMANDS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code."""
     args = _parser().parse_args(argv)
-    _set_threads(args.threads)
+    _set_threads(getattr(args, "threads", None))
     try:
         return _COMMANDS[args.command](args)
     except (CheckpointError, UsageError) as err:
@@ -386,6 +411,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NonFiniteLossError as err:
         print(f"detr3d: error: {err}", file=sys.stderr)
         return 3
+    except (ImportError, FileNotFoundError) as err:  # a missing optional extra or data file
+        print(f"detr3d: error: {err}", file=sys.stderr)
+        return 2
     except ValueError as err:  # validation errors of datasets/configs: a message, not a traceback
         print(f"detr3d: error: {err}", file=sys.stderr)
         return 2

@@ -25,10 +25,11 @@ class Detr3D(nn.Module):
     Args:
         backbone, neck, head: the three rooms; the neck's outputs must match the head's levels and channels.
         channels_last: run the backbone and neck (weights and activations) in channels-last memory format,
-            so the head's sampling op gets feature maps with C stride 1, its vectorised path. Measured on 2
-            CPU threads: at the paper's feature sizes the head is faster on channels-last maps (fused op
-            forward ~20%, head forward+backward ~8%) and ResNet-50 + FPN is ~5-10% faster from 6x128x224
-            up; only tiny images (64x96) favour NCHW. Hence the default; the flag can be flipped any time.
+            so the head's sampling op gets feature maps with C stride 1, its vectorised path. Measured at 2
+            threads: ResNet-50 + FPN forward+backward is ~30% faster at 928x1600 and ~9% at 128x224; the
+            head at the paper's feature sizes is faster too (the op's NCHW backward is several times slower
+            than its channels-last one). Only tiny images (64x96) favour NCHW (~10%). Hence the default;
+            the flag can be flipped at any time (it converts the conv weights).
     """
 
     def __init__(self, backbone: ResNet, neck: FPN, head: Detr3DHead, channels_last: bool = True) -> None:

@@ -111,3 +111,87 @@ def test_help_exits_cleanly():
     with pytest.raises(SystemExit) as exc:
         main(["--help"])
     assert exc.value.code == 0
+
+
+def test_nuscenes_flow_through_the_cli(tmp_path, capsys):
+    """prepare-synthetic-nuscenes -> train --data nuscenes -> predict -> official nuscenes-eval -> evaluate."""
+    pytest.importorskip("nuscenes")
+    root, run = tmp_path / "data", tmp_path / "run"
+    common = ["--data", "nuscenes", "--root", str(root), "--version", "v1.0-mini", "--threads", "1"]
+    assert (
+        main(
+            [
+                "prepare-synthetic-nuscenes",
+                "--root",
+                str(root),
+                "--train-scenes",
+                "1",
+                "--val-scenes",
+                "1",
+                "--samples-per-scene",
+                "2",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "train",
+                *common,
+                "--split",
+                "mini_train",
+                "--steps",
+                "1",
+                "--depth",
+                "18",
+                "--queries",
+                "20",
+                "--layers",
+                "2",
+                "--out",
+                str(run),
+            ]
+        )
+        == 0
+    )
+    results = tmp_path / "results.json"
+    assert (
+        main(
+            [
+                "predict",
+                *common,
+                "--split",
+                "mini_val",
+                "--checkpoint",
+                str(run / "last.pth"),
+                "--output",
+                str(results),
+            ]
+        )
+        == 0
+    )
+    submission = json.loads(results.read_text())
+    assert submission["meta"]["use_camera"] is True and len(submission["results"]) == 2
+    assert (
+        main(
+            [
+                "nuscenes-eval",
+                "--root",
+                str(root),
+                "--version",
+                "v1.0-mini",
+                "--split",
+                "mini_val",
+                "--results",
+                str(results),
+                "--out-dir",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 0
+    )
+    summary = json.loads((tmp_path / "eval" / "metrics_summary.json").read_text())
+    assert 0.0 <= summary["nd_score"] <= 1.0
+    assert main(["evaluate", *common, "--split", "mini_val", "--checkpoint", str(run / "last.pth")]) == 0
+    assert "NDS" in capsys.readouterr().out

@@ -939,3 +939,6 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
         "gt_attributes": [s["gt_attributes"] for s in samples],
         "meta": [s["meta"] for s in samples],
     }
+
+
+from detr3d.data.export import export_nuscenes  # noqa: E402, F401 - the nuScenes-schema export (export.py)

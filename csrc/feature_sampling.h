@@ -36,7 +36,10 @@ struct SamplingGradients {
 // out (B, Q, C) and mask (B, Q, N, P) bool.
 std::tuple<at::Tensor, at::Tensor> sampling_forward(const SamplingProblem& problem);
 
+// With `accumulate_into` (L tensors shaped and strided like the feats), feature gradients are added into
+// those buffers in place instead of being returned in fresh ones.
 SamplingGradients sampling_backward(const SamplingProblem& problem, const at::Tensor& grad_out,
-                                    const GradientRequest& request);
+                                    const GradientRequest& request,
+                                    const std::vector<at::Tensor>* accumulate_into = nullptr);
 
 }  // namespace detr3d_ops

@@ -453,7 +453,7 @@ inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, in
 
 template <typename T>
 void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
-                     const T* go_bcq, const std::vector<T*>& grad_feats, TapSums<T>* sums) {
+                     const T* go_bcq, const std::vector<T*>& grad_feats, bool zero_grads, TapSums<T>* sums) {
   const int64_t B = pr.B, N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const int64_t taps = static_cast<int64_t>(geo.taps.size());
   const int64_t cs = chunk_size(group), chunks = C / cs;
@@ -482,7 +482,7 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
             const T* next = c + 1 < (chunk + 1) * cs ? plane + lv.sC : plane;
             T* gplane = want_feats ? grad_feats[l] + base : nullptr;
             // Each gradient plane is zeroed right before its taps are scattered, while it is in cache.
-            if (want_feats) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
+            if (want_feats && zero_grads) zero_plane_or_map(gplane, sizeof(T), lv.H, lv.W, lv.sY, lv.sX, 1);
             for (int64_t k = k_begin; k < k_end; ++k) {
               const Tap<T>& t = geo.taps[k];
               const T gq = go[t.q];
@@ -556,7 +556,8 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
 
 template <typename T>
 void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels,
-                                  const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats) {
+                                  const Geometry<T>& geo, const T* go_bqc, const std::vector<T*>& grad_feats,
+                                  bool zero_grads) {
   const int64_t B = pr.B, N = pr.N, C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
   // A task zeroes one image row (b, n, l, y) of the gradient and scatters the taps that fall on it. Tasks are
   // numbered camera-major, (b, n) then level then row, so the threads' contiguous ranges get equal areas.
@@ -586,7 +587,7 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const int64_t y = row - level_start[l], b = bn / N, n = bn % N;
       const Level& lv = levels[l];
       T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
-      zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
+      if (zero_grads) zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
       const std::vector<int64_t>& first = row_first[bn * L + l];
       for (int64_t k = first[y]; k < first[y + 2]; ++k) {
         const Tap<T>& t = geo.taps[k];
@@ -657,14 +658,17 @@ void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Leve
 
 template <typename T>
 SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& grad_out,
-                                 const GradientRequest& req) {
+                                 const GradientRequest& req, const std::vector<at::Tensor>* accumulate_into) {
   const std::vector<Level> levels = describe_levels(pr);
   const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr, /*sort_buckets=*/true);
   const int64_t E = static_cast<int64_t>(geo.entries.size());
   const bool want_sums = req.reference_points || req.lidar2img || req.weights;
   SamplingGradients out;
   std::vector<T*> grad_ptrs;
-  if (req.feats) {
+  const bool zero_grads = accumulate_into == nullptr;
+  if (req.feats && accumulate_into != nullptr) {
+    for (const at::Tensor& g : *accumulate_into) grad_ptrs.push_back(g.data_ptr<T>());
+  } else if (req.feats) {
     for (const at::Tensor& f : pr.feats) {
       out.feats.push_back(at::empty_like(f, at::MemoryFormat::Preserve));  // every element written below
       grad_ptrs.push_back(out.feats.back().data_ptr<T>());
@@ -682,10 +686,10 @@ SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& gr
     if (is_channels_last(pr)) {
       const T* go_bqc = go.data_ptr<T>();
       if (want_sums) backward_sums_channels_last(pr, levels, geo, go_bqc, sums);
-      if (req.feats) backward_feats_channels_last(pr, levels, geo, go_bqc, grad_ptrs);
+      if (req.feats) backward_feats_channels_last(pr, levels, geo, go_bqc, grad_ptrs, zero_grads);
     } else {
       const at::Tensor go_bcq = go.transpose(1, 2).contiguous();
-      backward_planes(pr, levels, geo, go_bcq.data_ptr<T>(), grad_ptrs, want_sums ? &sums : nullptr);
+      backward_planes(pr, levels, geo, go_bcq.data_ptr<T>(), grad_ptrs, zero_grads, want_sums ? &sums : nullptr);
     }
   }
   const auto opts = grad_out.options();
@@ -721,9 +725,11 @@ std::tuple<at::Tensor, at::Tensor> sampling_forward(const SamplingProblem& probl
 }
 
 SamplingGradients sampling_backward(const SamplingProblem& problem, const at::Tensor& grad_out,
-                                    const GradientRequest& request) {
-  return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling_backward",
-                                    [&] { return backward_typed<scalar_t>(problem, grad_out, request); });
+                                    const GradientRequest& request,
+                                    const std::vector<at::Tensor>* accumulate_into) {
+  return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling_backward", [&] {
+    return backward_typed<scalar_t>(problem, grad_out, request, accumulate_into);
+  });
 }
 
 }  // namespace detr3d_ops

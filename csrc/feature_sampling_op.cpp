@@ -87,6 +87,14 @@ SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& refer
   return p;
 }
 
+void check_grad_out(const at::Tensor& grad_out, const SamplingProblem& problem) {
+  TORCH_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == problem.B && grad_out.size(1) == problem.Q &&
+                        grad_out.size(2) == problem.C,
+                    "grad_out: expected shape (B, Q, C) = (", problem.B, ", ", problem.Q, ", ", problem.C,
+                    "), got ", grad_out.sizes());
+  check_float(grad_out, "grad_out", problem.feats[0].scalar_type());
+}
+
 std::tuple<at::Tensor, at::Tensor> feature_sampling_cpu(const at::TensorList feats,
                                                         const at::Tensor& reference_points,
                                                         const at::Tensor& lidar2img, double image_height,
@@ -103,11 +111,7 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor, at::Tensor> feature_
     const std::optional<at::Tensor>& weights, double eps, std::array<bool, 4> output_mask) {
   const SamplingProblem problem =
       make_problem(feats, reference_points, lidar2img, image_height, image_width, pc_range, weights, eps);
-  TORCH_CHECK_VALUE(grad_out.dim() == 3 && grad_out.size(0) == problem.B && grad_out.size(1) == problem.Q &&
-                        grad_out.size(2) == problem.C,
-                    "grad_out: expected shape (B, Q, C) = (", problem.B, ", ", problem.Q, ", ", problem.C,
-                    "), got ", grad_out.sizes());
-  check_float(grad_out, "grad_out", feats[0].scalar_type());
+  check_grad_out(grad_out, problem);
   GradientRequest request;
   request.feats = output_mask[0];
   request.reference_points = output_mask[1];
@@ -117,6 +121,32 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor, at::Tensor> feature_
   // Gradients nobody asked for are returned as empty tensors (a custom op cannot return None).
   const auto none = [&](at::Tensor& t) { return t.defined() ? t : grad_out.new_empty({0}); };
   return {g.feats, none(g.reference_points), none(g.lidar2img), none(g.weights)};
+}
+
+void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::Tensor& grad_out,
+                                          const at::TensorList feats, const at::Tensor& reference_points,
+                                          const at::Tensor& lidar2img, double image_height, double image_width,
+                                          std::optional<at::ArrayRef<double>> pc_range,
+                                          const std::optional<at::Tensor>& weights, double eps) {
+  const SamplingProblem problem =
+      make_problem(feats, reference_points, lidar2img, image_height, image_width, pc_range, weights, eps);
+  check_grad_out(grad_out, problem);
+  TORCH_CHECK_VALUE(static_cast<int64_t>(grad_feats.size()) == problem.L, "grad_feats: expected ", problem.L,
+                    " tensors (one per level), got ", grad_feats.size());
+  std::vector<at::Tensor> into;
+  for (int64_t l = 0; l < problem.L; ++l) {
+    const at::Tensor& g = grad_feats[l];
+    const at::Tensor& f = problem.feats[l];
+    const std::string name = "grad_feats[" + std::to_string(l) + "]";
+    check_float(g, name.c_str(), f.scalar_type());
+    TORCH_CHECK_VALUE(g.sizes() == f.sizes() && g.strides() == f.strides(), name, ": expected the shape ",
+                      f.sizes(), " and strides ", f.strides(), " of feats[", l, "] (dense), got ", g.sizes(),
+                      " and ", g.strides());
+    into.push_back(g);
+  }
+  GradientRequest request;
+  request.feats = true;
+  sampling_backward(problem, grad_out.contiguous(), request, &into);
 }
 
 }  // namespace
@@ -129,11 +159,17 @@ TORCH_LIBRARY(detr3d_ops, m) {
       "feature_sampling_backward(Tensor grad_out, Tensor[] feats, Tensor reference_points, Tensor lidar2img, "
       "float image_height, float image_width, float[]? pc_range, Tensor? weights, float eps, "
       "bool[4] output_mask) -> (Tensor[], Tensor, Tensor, Tensor)");
+  // The feature gradient of one call added in place into buffers shared by several calls (SharedFeatures).
+  m.def(
+      "feature_sampling_accumulate_grad(Tensor(a!)[] grad_feats, Tensor grad_out, Tensor[] feats, "
+      "Tensor reference_points, Tensor lidar2img, float image_height, float image_width, float[]? pc_range, "
+      "Tensor? weights, float eps) -> ()");
 }
 
 TORCH_LIBRARY_IMPL(detr3d_ops, CPU, m) {
   m.impl("feature_sampling", &feature_sampling_cpu);
   m.impl("feature_sampling_backward", &feature_sampling_backward_cpu);
+  m.impl("feature_sampling_accumulate_grad", &feature_sampling_accumulate_grad_cpu);
 }
 
 }  // namespace detr3d_ops

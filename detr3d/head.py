@@ -360,6 +360,11 @@ class Detr3DHead(nn.Module):
         query_pos, query = (t.unsqueeze(0).expand(B, -1, -1) for t in self._split_queries())
         # The priors (B, Q, 3) are not detached: layer 0's box loss trains them (as the original).
         reference = self.initial_reference_points().unsqueeze(0).expand(B, -1, -1)
+        # All layers sample the same levels: with the project's samplers they share one feature-gradient
+        # buffer per level (detr3d_ops.SharedFeatures) instead of returning six dense gradients to sum.
+        known = (detr3d_ops.feature_sampling, detr3d_ops.reference.feature_sampling)
+        if all(layer.cross_attn.sampler in known for layer in self.layers):
+            feats = detr3d_ops.SharedFeatures(feats)
         outputs = []
         for layer, cls_branch, reg_branch in zip(
             self.layers, self.cls_branches, self.reg_branches, strict=True

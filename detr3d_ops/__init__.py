@@ -16,12 +16,13 @@ from detr3d_ops import (
     reference,
 )
 from detr3d_ops._validation import normalize
+from detr3d_ops.shared import SharedFeatures
 
-__all__ = ["feature_sampling", "reference"]
+__all__ = ["SharedFeatures", "feature_sampling", "reference"]
 
 
 def feature_sampling(
-    feats: Sequence[torch.Tensor],
+    feats: Sequence[torch.Tensor] | SharedFeatures,
     reference_points: torch.Tensor,
     lidar2img: torch.Tensor,
     image_size: Sequence[float],
@@ -32,7 +33,8 @@ def feature_sampling(
     """Sample multi-view, multi-level image features at the projections of 3D reference points.
 
     Args:
-        feats: L feature levels, each (B, N, C, H_l, W_l) covering the whole (padded) image.
+        feats: L feature levels, each (B, N, C, H_l, W_l) covering the whole (padded) image, or the same
+            wrapped in `SharedFeatures` when several calls sample them (one shared feature-gradient buffer).
         reference_points: (B, Q, 3) or (B, Q, P, 3); metric lidar-frame points, or in [0, 1] with pc_range.
         lidar2img: (B, N, 4, 4) lidar-to-pixel projection matrices.
         image_size: (H_img, W_img) in pixels, the image the feature maps cover.
@@ -44,9 +46,13 @@ def feature_sampling(
     Returns:
         out (B, Q, C) and mask (B, Q, N, P) bool (True where the projection is valid).
     """
-    args = normalize(feats, reference_points, lidar2img, image_size, pc_range, weights, eps)
+    shared = feats if isinstance(feats, SharedFeatures) else None
+    levels = shared.inputs if shared is not None else feats
+    args = normalize(levels, reference_points, lidar2img, image_size, pc_range, weights, eps)
     if args.feats[0].device.type != "cpu":
         return reference._sample(args)
+    if shared is not None:
+        return shared.sample(args)
     return torch.ops.detr3d_ops.feature_sampling(
         list(args.feats),
         args.reference_points,

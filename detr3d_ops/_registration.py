@@ -50,6 +50,22 @@ def _feature_sampling_backward_fake(
     )
 
 
+@torch.library.register_fake("detr3d_ops::feature_sampling_accumulate_grad")
+def _feature_sampling_accumulate_grad_fake(
+    grad_feats,
+    grad_out,
+    feats,
+    reference_points,
+    lidar2img,
+    image_height,
+    image_width,
+    pc_range,
+    weights,
+    eps,
+):
+    check_tensors(feats, reference_points, lidar2img, weights)
+
+
 def _setup_context(ctx, inputs, output):
     feats, reference_points, lidar2img, image_height, image_width, pc_range, weights, eps = inputs
     ctx.num_levels = len(feats)

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from detr3d_ops._validation import SamplingArgs, normalize
+from detr3d_ops.shared import SharedFeatures
 
 __all__ = ["feature_sampling", "project"]
 
@@ -67,7 +68,7 @@ def project(
 
 
 def feature_sampling(
-    feats: Sequence[torch.Tensor],
+    feats: Sequence[torch.Tensor] | SharedFeatures,
     reference_points: torch.Tensor,
     lidar2img: torch.Tensor,
     image_size: Sequence[float],
@@ -81,6 +82,8 @@ def feature_sampling(
     weights: None (masked average, eq. 4 of the paper), (B, Q, N, P, L) or (B, Q, N, P, L, G).
     Returns out (B, Q, C) and mask (B, Q, N, P).
     """
+    if isinstance(feats, SharedFeatures):  # plain autograd on the wrapped tensors
+        feats = feats.inputs
     args = normalize(feats, reference_points, lidar2img, image_size, pc_range, weights, eps)
     return _sample(args)
 

@@ -1,0 +1,152 @@
+"""Feature maps sampled by several `feature_sampling` calls, with one feature-gradient buffer for all of them.
+
+DETR3D's six decoder layers all sample the same FPN levels. Called plainly, every call's backward returns a
+dense gradient of every level (189 MB at the paper's configuration) and autograd then adds them up: six
+allocations and five full-size additions per training step. Wrapping the levels in `SharedFeatures` makes
+each call scatter its taps into one buffer per level, allocated once, and hands that buffer to autograd when
+the last call's backward has run. Gradients are the same; only where they are summed changes.
+
+    shared = SharedFeatures(feats)
+    for layer in layers:
+        out, mask = feature_sampling(shared, points, lidar2img, image_size, weights=w)
+
+Eager autograd only (the buffer lives outside the graph): under torch.compile pass the tensors themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from detr3d_ops._validation import SamplingArgs, check_tensors
+
+
+class SharedFeatures:
+    """L feature levels (B, N, C, H_l, W_l) that several sampling calls read; see the module docstring."""
+
+    def __init__(self, feats: Sequence[torch.Tensor]) -> None:
+        if isinstance(feats, torch.Tensor) or not isinstance(feats, Sequence):
+            raise TypeError(
+                f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
+            )
+        self.inputs = tuple(feats)
+        if not self.inputs:
+            raise ValueError("feats: expected at least one feature level, got an empty sequence")
+        # The op reads dense levels; the shared gradient buffers take exactly their strides.
+        self.feats = tuple(f.detach() if _is_dense(f) else f.detach().contiguous() for f in self.inputs)
+        self._grads: list[torch.Tensor] | None = None
+        self._token: torch.Tensor | None = None
+        if torch.is_grad_enabled() and any(f.requires_grad for f in self.inputs):
+            self._token = _Gather.apply(self, *self.inputs)
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+    def sample(self, args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
+        """One sampling call on normalised arguments (their `feats` are ignored: these levels are used)."""
+        check_tensors(self.feats, args.reference_points, args.lidar2img, args.weights)
+        params = (
+            args.image_height,
+            args.image_width,
+            list(args.pc_range) if args.pc_range is not None else None,
+            args.eps,
+        )
+        if self._token is None:  # no feature gradients wanted: the plain op (points/weights keep theirs)
+            return torch.ops.detr3d_ops.feature_sampling(
+                list(self.feats),
+                args.reference_points,
+                args.lidar2img,
+                params[0],
+                params[1],
+                params[2],
+                args.weights,
+                params[3],
+            )
+        return _SharedSample.apply(
+            self, self._token, args.reference_points, args.lidar2img, args.weights, params
+        )
+
+    def _accumulate(self, grad_out: torch.Tensor, points, lidar2img, weights, params) -> None:
+        if self._grads is None:
+            self._grads = [torch.zeros_like(f) for f in self.feats]
+        image_height, image_width, pc_range, eps = params
+        torch.ops.detr3d_ops.feature_sampling_accumulate_grad(
+            self._grads,
+            grad_out,
+            list(self.feats),
+            points,
+            lidar2img,
+            image_height,
+            image_width,
+            pc_range,
+            weights,
+            eps,
+        )
+
+
+def _is_dense(t: torch.Tensor) -> bool:
+    """Non-overlapping and dense in some dimension order (what the op reads without copying)."""
+    expected = 1
+    for d in sorted(range(t.dim()), key=t.stride):
+        if t.shape[d] == 1:
+            continue
+        if t.stride(d) != expected:
+            return False
+        expected *= t.shape[d]
+    return True
+
+
+class _Gather(torch.autograd.Function):
+    """Ties the levels to a scalar token every call consumes; its backward runs after all of theirs."""
+
+    @staticmethod
+    def forward(ctx, shared: SharedFeatures, *feats: torch.Tensor) -> torch.Tensor:
+        ctx.shared = shared
+        return feats[0].new_zeros(())
+
+    @staticmethod
+    def backward(ctx, _grad_token: torch.Tensor):
+        grads, ctx.shared._grads = ctx.shared._grads, None
+        return (None, *(grads if grads is not None else [None] * len(ctx.shared.inputs)))
+
+
+class _SharedSample(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, shared, token, points, lidar2img, weights, params):
+        image_height, image_width, pc_range, eps = params
+        out, mask = torch.ops.detr3d_ops.feature_sampling(
+            list(shared.feats), points, lidar2img, image_height, image_width, pc_range, weights, eps
+        )
+        ctx.shared, ctx.params, ctx.has_weights = shared, params, weights is not None
+        ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()))
+        ctx.mark_non_differentiable(mask)
+        return out, mask
+
+    @staticmethod
+    def backward(ctx, grad_out, _grad_mask):
+        points, lidar2img, *rest = ctx.saved_tensors
+        weights = rest[0] if ctx.has_weights else None
+        image_height, image_width, pc_range, eps = ctx.params
+        grad_out = grad_out.contiguous()
+        needs = ctx.needs_input_grad
+        want = [False, needs[2], needs[3], needs[4] and weights is not None]
+        grads = [None, None, None]
+        if any(want):
+            _, gp, gm, gw = torch.ops.detr3d_ops.feature_sampling_backward(
+                grad_out,
+                list(ctx.shared.feats),
+                points,
+                lidar2img,
+                image_height,
+                image_width,
+                pc_range,
+                weights,
+                eps,
+                want,
+            )
+            grads = [gp if want[1] else None, gm if want[2] else None, gw if want[3] else None]
+        if needs[1]:
+            ctx.shared._accumulate(grad_out, points, lidar2img, weights, ctx.params)
+        token_grad = grad_out.new_zeros(()) if needs[1] else None
+        return None, token_grad, *grads, None

@@ -45,6 +45,18 @@ SUBMISSION_META = {
     "use_external": False,
 }
 DEFAULT_IMAGE_SCALE = 0.14  # SyntheticNuScenes' default
+DEMO_IMAGE_SCALE = 0.1  # the demo's: 160x90 images (padded 160x96), ~2x the steps of 0.14 in the same time
+#: The demo's training defaults (measured on the 2-core box with short runs): from scratch the
+#: backbone gets the full lr, a higher lr (1e-3) and a short warm-up leave DETR's class-prior phase sooner,
+#: and no augmentation (GridMask/photometric distortion slow early learning; ``--augment`` turns it on).
+DEMO_TRAIN: dict[str, Any] = {
+    "checkpoint_every": 200,
+    "backbone_lr_mult": 1.0,
+    "lr": 1e-3,
+    "warmup_steps": 50,
+    "photometric": False,
+    "grid_mask": False,
+}
 
 
 class UsageError(ValueError):
@@ -155,19 +167,30 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("training")
-    g.add_argument("--image-scale", type=float, help=f"dataset image scale (default {DEFAULT_IMAGE_SCALE})")
+    g.add_argument(
+        "--image-scale",
+        type=float,
+        help=f"dataset image scale (default {DEFAULT_IMAGE_SCALE}; demo {DEMO_IMAGE_SCALE})",
+    )
     g.add_argument("--num-samples", type=int, help=f"train samples (default {DEFAULT_NUM_SAMPLES['train']})")
     g.add_argument("--batch-size", type=int, help="samples per step (default 1)")
-    g.add_argument("--lr", type=float, help="learning rate (default 2e-4)")
+    g.add_argument("--lr", type=float, help=f"learning rate (default 2e-4; demo {DEMO_TRAIN['lr']:g})")
     g.add_argument(
         "--backbone-lr-mult", type=float, help="backbone lr multiplier (default 1.0: from scratch)"
     )
-    g.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default min(500, steps / 10))")
+    g.add_argument(
+        "--warmup-steps",
+        type=int,
+        help=f"linear warm-up steps (default min(500, steps / 10); demo {DEMO_TRAIN['warmup_steps']})",
+    )
     g.add_argument("--seed", type=int, help="seed of the data order, augmentation and init (default 0)")
     g.add_argument("--num-workers", type=int, help="DataLoader workers (default 0)")
     g.add_argument("--log-every", type=int, help="steps between log.jsonl lines (default 10)")
     g.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default 200)")
-    g.add_argument("--no-augment", action="store_true", help="no photometric distortion or GridMask")
+    g.add_argument(
+        "--no-augment", action="store_true", help="no photometric distortion or GridMask (the demo's default)"
+    )
+    g.add_argument("--augment", action="store_true", help="demo: photometric distortion and GridMask on")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -184,6 +207,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="total optimiser steps (the schedule length; default 2000)")
     p.add_argument("--time-budget", type=float, help="stop (and save) after this many seconds of training")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pth (its model and config)")
+    p.add_argument(
+        "--config",
+        help="JSON config (a file or a shipped name: demo, detr3d_r50_nuscenes, detr3d_r101_nuscenes); "
+        "it gives the defaults, explicit flags override it",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a config value (JSON literal, else a string), e.g. model.num_queries=300; repeatable",
+    )
     p.add_argument(
         "--split",
         help="training split (embedded data: train; nuScenes: an official split, default mini_train)",
@@ -225,8 +260,9 @@ def _parser() -> argparse.ArgumentParser:
     _add_model_args(p)
     _add_train_args(p)
     _add_threads(p)
+    _add_visualize_parser(sub)
     nuscenes_cli.add_subcommands(sub)
-    for name in ("train", "evaluate", "predict"):
+    for name in ("train", "evaluate", "predict", "visualize"):
         nuscenes_cli.add_dataset_args(sub.choices[name])  # --data/--root/--version/--normalization
     return parser
 
@@ -268,8 +304,12 @@ def _train_config(args: argparse.Namespace, base: dict[str, Any], total_steps: i
             values[key] = getattr(args, flag)
     if "warmup_steps" not in values:
         values["warmup_steps"] = min(500, max(1, values["total_steps"] // 10))
+    if args.no_augment and args.augment:
+        raise UsageError("--augment and --no-augment: give one of them")
     if args.no_augment:
         values["photometric"] = values["grid_mask"] = False
+    if args.augment:
+        values["photometric"] = values["grid_mask"] = True
     values["progress"] = not args.quiet
     return TrainConfig.from_dict(values)
 
@@ -286,6 +326,8 @@ def _check_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     _check_positive(args, ("steps", "time_budget", "image_scale", "num_samples", "batch_size", "lr"))
+    if getattr(args, "config", None) or getattr(args, "set", None):
+        return _cmd_train_config(args)
     out = Path(args.out)
     if args.resume:
         ckpt = load_checkpoint(out / "last.pth")
@@ -313,6 +355,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     dataset = _dataset_of(args, split, num_samples, args.image_scale if nuscenes else scale, cfg.seed)
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
+    _write_run_config(args, out, model_cfg, cfg, dataset, split)
     summary = train(
         model, dataset, cfg, out, resume=args.resume, time_budget_s=args.time_budget, model_config=model_cfg
     )
@@ -365,7 +408,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _check_positive(args, ("minutes", "image_scale", "num_samples", "val_samples", "batch_size", "lr"))
     out = Path(args.out)
     model_cfg = _model_config(args)
-    scale = args.image_scale or DEFAULT_IMAGE_SCALE
+    scale = args.image_scale or DEMO_IMAGE_SCALE
     seed = args.seed or 0
     train_set = _dataset("train", args.num_samples, scale, seed)
     val_set = _dataset("val", args.val_samples, scale, seed)
@@ -374,7 +417,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     budget = args.minutes * 60.0
     per_step = seconds_per_step(model, train_set, args.batch_size or 1)
     steps = max(1, int(budget / per_step))
-    cfg = _train_config(args, {"checkpoint_every": 200, "backbone_lr_mult": 1.0}, steps)
+    cfg = _train_config(args, DEMO_TRAIN, steps)
     print(
         f"demo: {model_cfg.depth}-layer ResNet, {model_cfg.num_queries} queries, {model_cfg.num_layers} layers, "
         f"images {train_set.image_size}, {torch.get_num_threads()} threads; ~{per_step:.2f} s/step "
@@ -395,7 +438,132 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------- train --config, visualize
+
+
+def _explicit(args: argparse.Namespace, name: str, default: Any = None) -> bool:
+    """Whether flag ``name`` was given (its value differs from the parser default)."""
+    return getattr(args, name, default) != default
+
+
+def _write_run_config(
+    args: argparse.Namespace, out: Path, model_cfg: ModelConfig, cfg: TrainConfig, dataset: Any, split: str
+) -> None:
+    """OUT/config.json: the resolved configuration of a flags-only run (``train --config`` reads it back)."""
+    from detr3d.config import CONFIG_NAME, Config, DataConfig, RunConfig, save_config
+
+    nuscenes = getattr(args, "data", "synthetic") == "nuscenes"
+    scale = getattr(dataset, "image_scale", None)
+    data = DataConfig(
+        dataset="nuscenes" if nuscenes else "synthetic",
+        root=getattr(args, "root", None),
+        version=getattr(args, "version", None) or "v1.0-mini",
+        split=split,
+        image_scale=float(scale) if scale is not None else None,
+        num_samples=None if nuscenes else len(dataset),
+        normalization=getattr(args, "normalization", None),
+    )
+    run = RunConfig(out=str(out), time_budget_s=args.time_budget, threads=args.threads or 0)
+    save_config(Config(model_cfg, data, cfg, run), out / CONFIG_NAME)
+
+
+def _cmd_train_config(args: argparse.Namespace) -> int:
+    """``train --config FILE [--set K=V ...]``: the file (default the shipped demo.json) with the overrides
+    gives the defaults; explicit flags win; the resolved config goes to OUT/config.json."""
+    import dataclasses
+    import math
+
+    from detr3d.config import CONFIG_NAME, build_dataset, load_config, save_config
+
+    if args.resume:
+        raise UsageError("--config/--set: not with --resume (a resumed run keeps its checkpoint's config)")
+    conf = load_config(args.config or "demo", args.set)
+    model_cfg = dataclasses.replace(conf.model, **_model_flags(args))
+    data_flags = {
+        "dataset": args.data if _explicit(args, "data", "synthetic") else None,
+        "root": args.root,
+        "version": args.version if _explicit(args, "version", "v1.0-mini") else None,
+        "split": args.split,
+        "image_scale": args.image_scale,
+        "num_samples": args.num_samples,
+        "normalization": args.normalization,
+    }
+    data = dataclasses.replace(conf.data, **{k: v for k, v in data_flags.items() if v is not None})
+    cfg = _train_config(args, dataclasses.asdict(conf.train), args.steps)
+    cfg = dataclasses.replace(cfg, progress=conf.train.progress and not args.quiet)
+    dataset = build_dataset(data, seed=cfg.seed)
+    if conf.run.epochs is not None and args.steps is None:
+        steps = max(1, math.ceil(conf.run.epochs * len(dataset) / cfg.batch_size))
+        cfg = dataclasses.replace(cfg, total_steps=steps)
+    run = dataclasses.replace(
+        conf.run,
+        out=args.out if _explicit(args, "out", "runs/train") else conf.run.out,
+        time_budget_s=args.time_budget if args.time_budget is not None else conf.run.time_budget_s,
+        threads=args.threads or conf.run.threads,
+    )
+    if run.threads and not args.threads:
+        torch.set_num_threads(run.threads)
+    conf = dataclasses.replace(conf, model=model_cfg, data=data, train=cfg, run=run)
+    out = Path(run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(conf, out / CONFIG_NAME)
+    torch.manual_seed(cfg.seed)
+    model = build_model(model_cfg)
+    summary = train(model, dataset, cfg, out, time_budget_s=run.time_budget_s, model_config=model_cfg)
+    print(
+        f"step {summary['step']}/{cfg.total_steps} ({summary['reason']}), loss {summary['loss']:.4f}, "
+        f"{summary['samples_per_s']:.2f} samples/s; checkpoint {summary['checkpoint']}, "
+        f"config {out / CONFIG_NAME}"
+    )
+    return 0
+
+
+def _add_visualize_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("visualize", help="PNGs of one sample: BEV per decoder layer and the six cameras")
+    p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo")
+    p.add_argument("--split", default="val", help="train/val (embedded) or an official nuScenes split")
+    p.add_argument("--index", type=int, default=0, help="sample index in the split (default 0)")
+    p.add_argument("--out-dir", default="viz", help="output folder (default viz/)")
+    p.add_argument("--score-threshold", type=float, default=0.3, help="boxes drawn from this score (0.3)")
+    p.add_argument("--max-num", type=int, default=300, help="boxes decoded per layer (NMS-free top-k)")
+    p.add_argument("--layer", type=int, default=-1, help="decoder layer of the camera view (default last)")
+    p.add_argument("--bev-range", type=float, default=51.2, help="BEV half-width in metres (default 51.2)")
+    p.add_argument("--dpi", type=float, default=100, help="resolution of the camera view (default 100)")
+    p.add_argument("--bev-dpi", type=float, default=80, help="resolution of the BEV (default 80)")
+    p.add_argument("--num-samples", type=int, help="samples of the split (default: all)")
+    p.add_argument("--image-scale", type=float, help="default: the checkpoint's training scale")
+    p.add_argument("--seed", type=int, help="dataset seed (default: the checkpoint's)")
+    _add_threads(p)
+
+
+def _cmd_visualize(args: argparse.Namespace) -> int:
+    _check_positive(args, ("num_samples", "image_scale", "max_num", "bev_range", "dpi", "bev_dpi"))
+    from detr3d.viz import visualize
+
+    model, ckpt = _model_from_checkpoint(args.checkpoint)
+    dataset = _eval_dataset(args, ckpt)
+    if not -len(dataset) <= args.index < len(dataset):
+        raise UsageError(f"--index: {args.index} out of range for {len(dataset)} samples of {args.split!r}")
+    index = args.index % len(dataset)
+    paths = visualize(
+        model,
+        dataset,
+        index,
+        args.out_dir,
+        score_threshold=args.score_threshold,
+        max_num=args.max_num,
+        layer=args.layer,
+        bev_range=args.bev_range,
+        dpi=args.dpi,
+        bev_dpi=args.bev_dpi,
+        prefix=f"{args.split}_{index}",
+    )
+    print(f"bird's-eye view {paths['bev']}, camera view {paths['cameras']}")
+    return 0
+
+
 _COMMANDS = {"train": _cmd_train, "evaluate": _cmd_evaluate, "predict": _cmd_predict, "demo": _cmd_demo}
+_COMMANDS["visualize"] = _cmd_visualize
 _COMMANDS.update(nuscenes_cli.COMMANDS)
 
 

@@ -51,12 +51,14 @@ __all__ = [
     "predict",
     "save_checkpoint",
     "seconds_per_step",
+    "spread_reference_points",
     "train",
 ]
 
 CHECKPOINT_NAME = "last.pth"
 LOG_NAME = "log.jsonl"
 CHECKPOINT_FORMAT = "detr3d-train-v1"
+REFERENCE_INITS = ("paper", "uniform")
 
 
 class CheckpointError(RuntimeError):
@@ -136,11 +138,30 @@ class ModelConfig:
     norm: str = "frozen"
     norm_eval: bool = True
     style: str = "pytorch"
+    reference_init: str = "paper"
+
+    def __post_init__(self) -> None:
+        if self.reference_init not in REFERENCE_INITS:
+            raise ValueError(
+                f"reference_init: expected one of {REFERENCE_INITS}, got {self.reference_init!r}"
+            )
 
     @classmethod
     def cpu_demo(cls, **overrides: Any) -> ModelConfig:
-        """ResNet-18 trained from scratch (no frozen stages, BatchNorm in train mode), 300 queries."""
-        values = dict(depth=18, num_queries=300, frozen_stages=-1, norm="batch", norm_eval=False)
+        """The demo's smaller DETR3D, trained from scratch on 1-2 CPU cores: ResNet-18 (no frozen stages,
+        BatchNorm in train mode), 150 queries, 3 decoder layers, 128 dims, query priors spread over the BEV
+        range (``reference_init="uniform"``). Same architecture as the paper's, only smaller; chosen by
+        short measured runs (loss and metric after 4 minutes)."""
+        values: dict[str, Any] = dict(
+            depth=18,
+            num_queries=150,
+            num_layers=3,
+            embed_dims=128,
+            frozen_stages=-1,
+            norm="batch",
+            norm_eval=False,
+            reference_init="uniform",
+        )
         values.update(overrides)
         return cls(**values)
 
@@ -166,9 +187,32 @@ def build_model(config: ModelConfig | Mapping[str, Any]) -> nn.Module:
     cfg = config if isinstance(config, ModelConfig) else ModelConfig.from_dict(config)
     kwargs = asdict(cfg)
     norm_eval = kwargs.pop("norm_eval")
+    reference_init = kwargs.pop("reference_init")
     model = build_detr3d(**kwargs)
     model.backbone.norm_eval = norm_eval
+    if reference_init == "uniform":
+        spread_reference_points(model.head)
     return model.train()
+
+
+@torch.no_grad()
+def spread_reference_points(head: nn.Module, seed: int = 1, margin: float = 0.05) -> None:
+    """Re-initialise ``head.reference_points`` (the Linear from query_pos to the priors) so the initial
+    reference points lie (as nearly as a linear map of the query embedding allows) uniformly in the BEV
+    square ``[margin, 1 - margin]^2`` at normalised height 0.5 (about 1 m above the lidar-frame ground).
+
+    The paper's init (xavier weight, zero bias) leaves them at sigmoid(N(0, ~1.4^2)), bunched at the centre
+    and the corners; this is an explicit option (`ModelConfig.reference_init`), used by the CPU demo, where it
+    lowers the loss measurably early in training. Least-squares fit of the weight (bias 0); exact when
+    ``num_queries <= embed_dims``. Deterministic: targets from ``seed``, the embedding as initialised.
+    """
+    query_pos = head._split_queries()[0].detach()
+    gen = torch.Generator().manual_seed(seed)
+    xy = torch.rand(query_pos.shape[0], 2, generator=gen) * (1.0 - 2.0 * margin) + margin
+    target = torch.cat((xy, torch.full_like(xy[:, :1], 0.5)), 1)
+    logits = torch.log(target / (1.0 - target))
+    head.reference_points.weight.copy_(torch.linalg.lstsq(query_pos, logits).solution.T)
+    head.reference_points.bias.zero_()
 
 
 # ------------------------------------------------------------------------------------ optimiser, schedule

@@ -142,6 +142,14 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
     cfg = _cfg()
     straight = _tiny_model()
     train(straight, tiny_data, cfg, tmp_path / "a", model_config=TINY)
+    # Two identical runs can differ by float rounding (oneDNN may change convolution algorithms between
+    # runs in one process); resuming must stay within that noise of the uninterrupted run.
+    again = _tiny_model()
+    train(again, tiny_data, cfg, tmp_path / "c", model_config=TINY)
+    noise = max(
+        (x - y).abs().max().item()
+        for x, y in zip(straight.state_dict().values(), again.state_dict().values(), strict=True)
+    )
 
     first = _tiny_model()
     summary = train(first, tiny_data, cfg, tmp_path / "b", callback=lambda info: info["step"] == 3)
@@ -156,7 +164,7 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
     assert summary["step"] == 5 and summary["reason"] == "completed"
     a, b = straight.state_dict(), resumed.state_dict()
     for name in a:
-        torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-6, msg=name)
+        torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-6 + 4 * noise, msg=name)
     opt_a = load_checkpoint(tmp_path / "a" / "last.pth")["optimizer"]
     opt_b = load_checkpoint(tmp_path / "b" / "last.pth")["optimizer"]
     assert [g["lr"] for g in opt_a["param_groups"]] == pytest.approx([g["lr"] for g in opt_b["param_groups"]])

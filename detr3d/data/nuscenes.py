@@ -26,6 +26,13 @@ optional extra: ``pip install "detr3d[nuscenes]"``) and yields the same dict as 
   num_cams_visible (cameras in which any box corner projects into the image in front of the camera, the
   devkit's ``BoxVisibility.ANY``), instance_tokens, annotation_tokens, image_files, image_size_unpadded.
 
+Broken files: an image that is missing or cannot be decoded raises `SampleFileError` naming the file and
+the sample; a table that cannot be parsed raises `SampleFileError` naming the table. With
+``skip_bad_samples=True`` samples with missing images are dropped when the dataset is built, and a sample
+whose image fails to decode is replaced by the next good one when it is read; either way the sample token
+and the reason are recorded in ``skipped`` (per process: DataLoader workers count their own) and a warning
+is issued.
+
 Splits: the official names of ``nuscenes.utils.splits`` (train, val, test, mini_train, mini_val,
 train_detect, train_track; checked against the version as the devkit does), "all" (every scene of the
 version), or an explicit sequence of scene names. Samples are ordered scene by scene (table order), in time
@@ -34,8 +41,10 @@ order within a scene.
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -51,6 +60,7 @@ from detr3d.data.rig import CAM_NAMES, scaled_image_size
 __all__ = [
     "INSTALL_HINT",
     "NuScenesDataset",
+    "SampleFileError",
     "build_nuscenes_dataset",
     "open_nuscenes",
     "require_devkit",
@@ -61,6 +71,10 @@ __all__ = [
 INSTALL_HINT = 'pip install "detr3d[nuscenes]"'
 _ATTRIBUTE_INDEX = {name: i for i, name in enumerate(ATTRIBUTES)}
 _CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+
+
+class SampleFileError(OSError):
+    """A dataset file (image or table) is missing, truncated or corrupt; the message names the file."""
 
 
 def require_devkit() -> Any:
@@ -94,7 +108,26 @@ def open_nuscenes(root: str | os.PathLike, version: str = "v1.0-mini", verbose: 
             f"root: no nuScenes tables at {str(path / version)!r} (expected {version}/sample.json etc.; "
             "see docs/nuscenes.md for the folder layout)"
         )
-    return _open_cached(str(path), version, bool(verbose))
+    try:
+        return _open_cached(str(path), version, bool(verbose))
+    except (ValueError, KeyError, TypeError) as err:  # json.JSONDecodeError is a ValueError
+        broken = _first_unparsable_table(path / version)
+        if broken is None:
+            raise
+        raise SampleFileError(f"nuScenes table {str(broken[0])!r}: cannot be parsed ({broken[1]})") from err
+
+
+def _first_unparsable_table(folder: Path) -> tuple[Path, str] | None:
+    """The first table of ``folder`` that is not a JSON list of records (only run after a failed open)."""
+    for table in sorted(folder.glob("*.json")):
+        try:
+            with open(table, encoding="utf-8") as f:
+                records = json.load(f)
+        except (OSError, ValueError) as err:
+            return table, f"{type(err).__name__}: {err}"
+        if not isinstance(records, list):
+            return table, f"expected a JSON list of records, got {type(records).__name__}"
+    return None
 
 
 def split_scenes(nusc: Any, split: str | Sequence[str]) -> list[dict[str, Any]]:
@@ -183,6 +216,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         keep_empty_boxes: keep gt boxes without lidar/radar points (meta num_pts 0; the metric drops them).
         pc_range: drop gt boxes whose centre is outside (x_min, y_min, _, x_max, y_max, _); None keeps all.
         nusc: an open ``NuScenes`` to reuse (default: `open_nuscenes`, cached per root and version).
+        skip_bad_samples: drop samples with missing images and replace samples with undecodable images by
+            the next good one instead of raising `SampleFileError`; ``skipped`` maps their tokens to why.
     """
 
     def __init__(
@@ -198,6 +233,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         pc_range: Sequence[float] | None = PC_RANGE,
         nusc: Any = None,
         verbose: bool = False,
+        skip_bad_samples: bool = False,
     ) -> None:
         require_devkit()
         if image_scale is not None and (
@@ -231,9 +267,40 @@ class NuScenesDataset(torch.utils.data.Dataset):
                 self._frame_index.append(frame)
                 token = self.nusc.get("sample", token)["next"]
                 frame += 1
+        self.skip_bad_samples = bool(skip_bad_samples)
+        self.skipped: dict[str, str] = {}  # sample token -> reason, for skip_bad_samples
+        if self.skip_bad_samples:
+            self._drop_samples_with_missing_images()
         if not self.sample_tokens:
             raise ValueError(f"split: {split!r} has no samples in {version!r}")
         self.has_annotations = len(self.nusc.sample_annotation) > 0
+
+    def _drop_samples_with_missing_images(self) -> None:
+        keep = []
+        for i, token in enumerate(self.sample_tokens):
+            sample = self.nusc.get("sample", token)
+            missing = [
+                path
+                for cam in CAM_NAMES
+                if cam in sample["data"]
+                and not (
+                    path := Path(self.nusc.dataroot) / self._sample_data(sample, cam)["filename"]
+                ).is_file()
+            ]
+            if missing:
+                self._skip(token, f"missing image {str(missing[0])!r}")
+            else:
+                keep.append(i)
+        self.sample_tokens = [self.sample_tokens[i] for i in keep]
+        self._frame_index = [self._frame_index[i] for i in keep]
+
+    def _skip(self, token: str, reason: str) -> None:
+        self.skipped[token] = reason
+        warnings.warn(f"skipping sample {token!r}: {reason}", RuntimeWarning, stacklevel=3)
+
+    @property
+    def num_skipped(self) -> int:
+        return len(self.skipped)
 
     def __len__(self) -> int:
         return len(self.sample_tokens)
@@ -409,11 +476,18 @@ class NuScenesDataset(torch.utils.data.Dataset):
 
         out = np.empty((len(files), size[0], size[1], 3), dtype=np.uint8)
         for i, path in enumerate(files):
-            with Image.open(path) as img:
-                img = img.convert("RGB")
-                if img.size != (size[1], size[0]):
-                    img = img.resize((size[1], size[0]), Image.BILINEAR)
-                out[i] = np.asarray(img)
+            try:
+                with Image.open(path) as img:
+                    img = img.convert("RGB")  # decodes: truncated or corrupt data fails here
+                    if img.size != (size[1], size[0]):
+                        img = img.resize((size[1], size[0]), Image.BILINEAR)
+                    out[i] = np.asarray(img)
+            except FileNotFoundError as err:
+                raise SampleFileError(f"image {str(path)!r}: no such file") from err
+            except Exception as err:  # PIL raises OSError, ValueError, SyntaxError, ... for broken files
+                raise SampleFileError(
+                    f"image {str(path)!r}: cannot be decoded ({type(err).__name__}: {err})"
+                ) from err
         return out
 
     def normalize(self, raw: np.ndarray, padded: tuple[int, int]) -> torch.Tensor:
@@ -425,11 +499,28 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return torch.from_numpy(out)
 
     def raw_sample(self, index: int) -> dict[str, Any]:
-        """`annotations` plus ``images_uint8`` (N, h, w, 3) RGB before normalisation and padding."""
-        out = self.annotations(index)
-        meta = out["meta"]
-        out["images_uint8"] = self.load_images(meta["image_files"], meta["image_size_unpadded"])
-        return out
+        """`annotations` plus ``images_uint8`` (N, h, w, 3) RGB before normalisation and padding.
+
+        `SampleFileError` (naming the file and the sample) for a missing or undecodable image; with
+        ``skip_bad_samples`` the next sample whose images load is returned instead (and the bad one recorded).
+        """
+        position = self._check_index(index)
+        for attempt in range(len(self)):
+            current = (position + attempt) % len(self)
+            if self.skip_bad_samples and self.sample_tokens[current] in self.skipped:
+                continue  # known bad: not decoded (nor warned about) again
+            out = self.annotations(current)
+            meta = out["meta"]
+            try:
+                out["images_uint8"] = self.load_images(meta["image_files"], meta["image_size_unpadded"])
+            except SampleFileError as err:
+                message = f"sample {meta['sample_token']!r} (index {current}): {err}"
+                if not self.skip_bad_samples:
+                    raise SampleFileError(message) from err.__cause__
+                self._skip(meta["sample_token"], str(err))
+                continue
+            return out
+        raise SampleFileError(f"no sample of the {len(self)} in split {self.split!r} has readable images")
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         """The contract sample: images, image_size, lidar2img, gt_boxes, gt_labels, gt_attributes, meta."""

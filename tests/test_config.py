@@ -1,0 +1,199 @@
+"""`detr3d.config`: round trip, overrides, errors naming the key, the shipped files, ``train --config``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import pytest
+import torch
+
+from detr3d.cli import main
+from detr3d.config import (
+    CONFIG_NAME,
+    Config,
+    apply_overrides,
+    config_from_dict,
+    load_config,
+    parse_override,
+    save_config,
+    shipped_configs,
+)
+from detr3d.data.rig import padded_size, scaled_image_size
+from detr3d.engine import ModelConfig, TrainConfig
+
+TINY_SET = [
+    "--set",
+    "model.num_queries=20",
+    "--set",
+    "model.num_layers=2",
+    "--set",
+    "model.embed_dims=32",
+    "--set",
+    "data.image_scale=0.04",
+]
+
+
+@pytest.fixture(autouse=True)
+def _restore_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_round_trip_through_dict_and_file(tmp_path):
+    conf = Config(model=ModelConfig.cpu_demo(num_queries=7), train=TrainConfig(lr=1e-3, total_steps=5))
+    assert config_from_dict(conf.to_dict()) == conf
+    assert config_from_dict(json.loads(json.dumps(conf.to_dict()))) == conf
+    path = save_config(conf, tmp_path / "c.json")
+    assert load_config(path) == conf
+    assert config_from_dict({}) == Config()  # omitted keys keep the defaults
+    partial = config_from_dict({"model": {"depth": 18}})
+    assert partial.model == ModelConfig(depth=18) and partial.train == TrainConfig()
+
+
+def test_overrides_parse_json_literals_else_strings(tmp_path):
+    assert parse_override("model.num_queries=300") == ("model.num_queries", 300)
+    assert parse_override("data.root=/data/nuscenes") == ("data.root", "/data/nuscenes")
+    assert parse_override("data.root=null") == ("data.root", None)
+    assert parse_override('run.out="a=b"') == ("run.out", "a=b")
+    path = save_config(Config(), tmp_path / "c.json")
+    conf = load_config(
+        path,
+        [
+            "model.num_queries=300",
+            "train.lr=1e-3",
+            "train.lr=5e-4",  # the last one wins
+            "model.norm_eval=false",
+            "data.image_scale=1",  # an int where a float is expected is widened
+            "data.root=/data/nuscenes",
+            "run.epochs=24",
+            "description=hello world",
+        ],
+    )
+    assert conf.model.num_queries == 300 and conf.model.norm_eval is False
+    assert conf.train.lr == 5e-4
+    assert conf.data.image_scale == 1.0 and isinstance(conf.data.image_scale, float)
+    assert conf.data.root == "/data/nuscenes" and conf.run.epochs == 24.0
+    assert conf.description == "hello world"
+    assert load_config(path, ["data.root=null"]).data.root is None
+    base = {"model": {"depth": 50}}
+    assert apply_overrides(base, ["model.depth=18"]) == {"model": {"depth": 18}}
+    assert base == {"model": {"depth": 50}}  # not modified in place
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["model.nope=1"], "model.nope: unknown key"),
+        (["train.learning_rate=1e-3"], "train.learning_rate: unknown key"),
+        (["bogus.x=1"], "unknown section 'bogus'"),
+        (["colour=red"], "colour: unknown key"),
+        (["model.depth.x=1"], "model.depth.x: unknown key"),
+        (["model=1"], "model: a section"),
+        (["novalue"], "SECTION.KEY=VALUE"),
+    ],
+)
+def test_unknown_keys_are_rejected(tmp_path, overrides, message):
+    path = save_config(Config(), tmp_path / "c.json")
+    with pytest.raises(ValueError, match=message):
+        load_config(path, overrides)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("model.num_queries=abc", r"model\.num_queries: expected int, got 'abc'"),
+        ("model.num_queries=3.5", r"model\.num_queries: expected int"),
+        ("model.num_queries=true", r"model\.num_queries: expected int"),
+        ("model.norm_eval=1", r"model\.norm_eval: expected bool"),
+        ("train.lr=fast", r"train\.lr: expected float"),
+        ("data.image_scale=big", r"data\.image_scale: expected float or null"),
+        ("data.root=3", r"data\.root: expected str or null"),
+        ("model.style=[1]", r"model\.style: expected str"),
+        ("train.lr=-1", r"train\.lr: expected a positive number"),  # the dataclass's own range check
+        ("data.dataset=kitti", r"data\.dataset: expected one of"),
+    ],
+)
+def test_wrong_types_name_the_key_and_the_type(tmp_path, override, message):
+    path = save_config(Config(), tmp_path / "c.json")
+    with pytest.raises(ValueError, match=message):
+        load_config(path, [override])
+
+
+def test_bad_files_are_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="shipped configs"):
+        load_config(tmp_path / "missing.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_config(tmp_path / "bad.json")
+    (tmp_path / "list.json").write_text("[1]")
+    with pytest.raises(ValueError, match="JSON object"):
+        load_config(tmp_path / "list.json")
+    with pytest.raises(ValueError, match="model: expected an object"):
+        config_from_dict({"model": 3})
+
+
+def test_the_shipped_files_load():
+    assert {"demo", "detr3d_r101_nuscenes", "detr3d_r50_nuscenes"} <= set(shipped_configs())
+    for name in shipped_configs():
+        assert isinstance(load_config(name), Config)
+    r101 = load_config("detr3d_r101_nuscenes.json")
+    m, d, t = r101.model, r101.data, r101.train
+    assert (m.depth, m.style, m.num_queries, m.num_layers, m.embed_dims) == (101, "caffe", 900, 6, 256)
+    assert (d.dataset, d.image_scale, d.normalization) == ("nuscenes", 1.0, "caffe")
+    assert padded_size(scaled_image_size(d.image_scale)) == (928, 1600)
+    assert (t.lr, t.weight_decay, t.backbone_lr_mult, t.grad_clip) == (2e-4, 0.01, 0.1, 35.0)
+    assert r101.run.epochs == 24 and t.total_steps == 24 * 28130 // t.batch_size
+    r50 = load_config("detr3d_r50_nuscenes")
+    assert (r50.model.depth, r50.model.style, r50.data.normalization) == (50, "pytorch", "pytorch")
+    assert r50.train == r101.train and r50.run.epochs == 24
+
+
+def test_demo_json_is_the_cpu_demo():
+    """demo.json mirrors ModelConfig.cpu_demo and the `detr3d train` defaults: update it with them."""
+    demo = load_config("demo")
+    assert asdict(demo.model) == asdict(ModelConfig.cpu_demo())
+    assert (demo.data.dataset, demo.data.image_scale) == ("synthetic", 0.14)
+    assert (demo.train.total_steps, demo.train.backbone_lr_mult, demo.train.checkpoint_every) == (
+        2000,
+        1.0,
+        200,
+    )
+
+
+def test_train_with_config_writes_the_resolved_config(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--config", "demo", *TINY_SET, "--set", "model.depth=34", "--set", "run.epochs=1"]
+    args += ["--set", "data.num_samples=2", "--depth", "18", "--out", str(out), "--quiet", "--threads", "1"]
+    assert main(args) == 0
+    assert "config.json" in capsys.readouterr().out
+    conf = load_config(out / CONFIG_NAME)
+    assert conf.model.depth == 18  # the explicit flag beats --set
+    assert conf.model.num_queries == 20 and conf.data.image_scale == 0.04
+    assert conf.train.total_steps == 2  # one epoch of 2 samples at batch 1
+    assert conf.run.out == str(out)
+    ckpt = torch.load(out / "last.pth", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["model_config"] == asdict(conf.model)
+    assert ckpt["train_config"] == asdict(conf.train)
+    # the written file reproduces the run's configuration
+    again = tmp_path / "again"
+    assert (
+        main(["train", "--config", str(out / CONFIG_NAME), "--out", str(again), "--steps", "1", "--quiet"])
+        == 0
+    )
+    conf2 = load_config(again / CONFIG_NAME)
+    assert conf2.model == conf.model and conf2.data == conf.data and conf2.train.total_steps == 1
+
+
+def test_flag_only_train_writes_config_json_and_errors(tmp_path, capsys):
+    out = tmp_path / "run"
+    tiny = ["--image-scale", "0.04", "--layers", "2", "--queries", "20", "--embed-dims", "32"]
+    assert main(["train", "--out", str(out), "--num-samples", "1", "--steps", "1", "--quiet", *tiny]) == 0
+    conf = load_config(out / CONFIG_NAME)
+    assert conf.model.num_queries == 20 and conf.train.total_steps == 1 and conf.data.num_samples == 1
+    assert main(["train", "--out", str(out), "--resume", "--config", "demo"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["train", "--out", str(out), "--set", "model.nope=1"]) == 2
+    assert "model.nope" in capsys.readouterr().err
+    assert main(["train", "--out", str(out), "--config", "nonexistent"]) == 2

@@ -1,0 +1,220 @@
+"""Pipeline faults (issue #7): broken dataset files, interrupted checkpoint writes, unsafe checkpoint loads.
+
+Covered elsewhere, not repeated here: an exception half way through a checkpoint write
+(tests/test_engine.py::test_checkpoint_write_is_atomic), unreadable / foreign checkpoints naming the file
+(test_load_checkpoint_errors_name_the_file), and a NaN loss stopping training with the last good checkpoint
+kept (test_nan_stops_training_and_keeps_the_last_good_checkpoint).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("nuscenes")
+pytest.importorskip("PIL")
+
+from detr3d import engine  # noqa: E402
+from detr3d.data.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes  # noqa: E402
+from detr3d.data.synthetic import export_nuscenes  # noqa: E402
+
+VERSION = "v1.0-mini"
+SPLIT = "all"
+
+
+@pytest.fixture(scope="module")
+def clean_root(tmp_path_factory):
+    path = tmp_path_factory.mktemp("nuscenes_clean")
+    export_nuscenes(path, VERSION, train_scenes=1, val_scenes=1, samples_per_scene=2)
+    return path
+
+
+@pytest.fixture
+def root(clean_root, tmp_path):
+    """A private copy of the exported root (open_nuscenes caches per path: every test gets a new path)."""
+    path = tmp_path / "nuscenes"
+    shutil.copytree(clean_root, path)
+    return path
+
+
+def _image(ds: NuScenesDataset, index: int, cam: int = 0) -> Path:
+    return Path(ds.geometry(index)["image_files"][cam])
+
+
+# --------------------------------------------------------------------------------------------- images
+def _corrupt(path: Path) -> None:
+    path.write_bytes(b"\xff\xd8\xff\xe0 not really a JPEG" + bytes(range(256)) * 4)
+
+
+def _truncate_half(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+@pytest.mark.parametrize(
+    "damage", [_corrupt, _truncate_half, Path.unlink], ids=["corrupt", "truncated", "missing"]
+)
+def test_broken_image_raises_naming_the_file_and_the_sample(root, damage):
+    ds = NuScenesDataset(root, VERSION, SPLIT)
+    assert len(ds) == 4
+    path = _image(ds, 1, cam=3)
+    token = ds.sample_tokens[1]
+    damage(path)
+    ds[0], ds[2]  # the other samples still load  # noqa: B018
+    with pytest.raises(SampleFileError, match=re.escape(str(path))) as info:
+        ds[1]
+    assert token in str(info.value)
+
+
+@pytest.mark.parametrize("damage", [_corrupt, _truncate_half], ids=["corrupt", "truncated"])
+def test_skip_bad_samples_replaces_an_undecodable_sample_and_counts_it(root, damage):
+    ds = NuScenesDataset(root, VERSION, SPLIT, skip_bad_samples=True)
+    bad = ds.sample_tokens[1]
+    damage(_image(ds, 1))
+    with pytest.warns(RuntimeWarning, match=bad):
+        sample = ds[1]
+    assert sample["meta"]["sample_token"] == ds.sample_tokens[2]  # the next good sample
+    assert ds.num_skipped == 1 and str(_image(ds, 1)) in ds.skipped[bad]
+    assert ds[1]["meta"]["sample_token"] == ds.sample_tokens[2]  # known bad: skipped without a new warning
+    assert ds.num_skipped == 1
+    assert [ds[i]["meta"]["sample_token"] for i in (0, 2, 3)] == [ds.sample_tokens[i] for i in (0, 2, 3)]
+
+
+def test_skip_bad_samples_drops_samples_with_missing_images(root):
+    full = NuScenesDataset(root, VERSION, SPLIT)
+    tokens = list(full.sample_tokens)
+    _image(full, 2, cam=5).unlink()
+    with pytest.warns(RuntimeWarning, match="missing image"):
+        ds = NuScenesDataset(root, VERSION, SPLIT, skip_bad_samples=True, nusc=full.nusc)
+    assert ds.sample_tokens == tokens[:2] + tokens[3:]
+    assert ds.num_skipped == 1 and tokens[2] in ds.skipped
+    assert [ds[i]["meta"]["frame_index"] for i in range(len(ds))] == [0, 1, 1]  # frames follow the samples
+
+
+def test_skip_bad_samples_with_no_readable_sample_raises(root):
+    ds = NuScenesDataset(root, VERSION, SPLIT, skip_bad_samples=True)
+    for i in range(len(ds)):
+        _corrupt(_image(ds, i))
+    with pytest.warns(RuntimeWarning), pytest.raises(SampleFileError, match="no sample of the 4"):
+        ds[0]
+
+
+# --------------------------------------------------------------------------------------------- tables
+def test_truncated_annotation_table_raises_naming_the_table(root):
+    table = root / VERSION / "sample_annotation.json"
+    data = table.read_bytes()
+    table.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SampleFileError, match=re.escape(str(table.resolve()))):
+        open_nuscenes(root, VERSION)
+
+
+def test_annotation_table_missing_records_loads_with_fewer_boxes(root):
+    """A table cut at a record boundary is valid JSON: the devkit opens it and the samples lose boxes."""
+    table = root / VERSION / "sample_annotation.json"
+    records = json.loads(table.read_text())
+    assert len(records) > 2
+    full = NuScenesDataset(root, VERSION, SPLIT)
+    before = sum(len(full.annotations(i)["meta"]["annotation_tokens"]) for i in range(len(full)))
+    kept = {r["token"] for r in records[: len(records) // 2]}
+    cut = []
+    for r in records[: len(records) // 2]:  # keep the prev / next chain consistent, as the devkit needs
+        cut.append(
+            {
+                **r,
+                "prev": r["prev"] if r["prev"] in kept else "",
+                "next": r["next"] if r["next"] in kept else "",
+            }
+        )
+    table.write_text(json.dumps(cut))
+    moved = root.parent / "cut"
+    shutil.copytree(root, moved)  # a new path: open_nuscenes caches per root
+    ds = NuScenesDataset(moved, VERSION, SPLIT)
+    after = sum(len(ds.annotations(i)["meta"]["annotation_tokens"]) for i in range(len(ds)))
+    assert 0 < after < before
+
+
+def test_missing_table_folder_names_the_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match=re.escape(str((tmp_path / VERSION).resolve()))):
+        NuScenesDataset(tmp_path, VERSION, SPLIT)
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+_KILLED_WRITER = textwrap.dedent(
+    """
+    import os, signal, sys
+    import torch
+    from detr3d import engine
+
+    path = sys.argv[1]
+    engine.save_checkpoint({"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}, path)
+
+    def killed(payload, f):
+        f.write(b"PK\\x03\\x04" + b"half a checkpoint" * 1000)
+        f.flush()
+        os.kill(os.getpid(), signal.SIGKILL)  # no exception handler, no cleanup: the process just dies
+
+    engine._write_payload = killed
+    engine.save_checkpoint({"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.zeros(3)}, "step": 2}, path)
+    """
+)
+
+
+def test_checkpoint_write_killed_half_way_keeps_the_last_good_checkpoint(tmp_path):
+    """SIGKILL during the write (unlike an exception, nothing can clean up): the previous file stays intact,
+    the partial temp file never replaces it, and the next save and load work despite the leftover."""
+    path = tmp_path / "last.pth"
+    result = subprocess.run(
+        [sys.executable, "-c", _KILLED_WRITER, str(path)], capture_output=True, timeout=120
+    )
+    assert result.returncode == -9, result.stderr.decode()
+    loaded = engine.load_checkpoint(path)
+    assert loaded["step"] == 1 and torch.equal(loaded["model"]["w"], torch.ones(3))
+    leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pth"]
+    assert len(leftovers) == 1 and leftovers[0].name.startswith(".last.pth.tmp-")
+    with pytest.raises(engine.CheckpointError, match=re.escape(leftovers[0].name)):
+        engine.load_checkpoint(leftovers[0])  # the partial file is not a checkpoint
+    engine.save_checkpoint(
+        {"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.full((3,), 2.0)}, "step": 3}, path
+    )
+    assert engine.load_checkpoint(path)["step"] == 3
+
+
+def test_every_torch_load_is_weights_only():
+    """torch.load unpickles arbitrary code unless weights_only=True: every call in the package must pass it
+    (the convert command's --unsafe-load is the one, opt-in, exception: weights_only=not unsafe)."""
+    package = Path(engine.__file__).resolve().parent
+    calls = []
+    for source in sorted(package.rglob("*.py")):
+        text = source.read_text(encoding="utf-8")
+        for match in re.finditer(r"torch\.load\(", text):
+            depth, end = 0, match.end() - 1
+            for end in range(match.end() - 1, len(text)):
+                depth += {"(": 1, ")": -1}.get(text[end], 0)
+                if depth == 0:
+                    break
+            calls.append((source.relative_to(package), text[match.start() : end + 1]))
+    assert calls, "no torch.load call found: the scan is broken"
+    for where, call in calls:
+        assert re.search(r"weights_only\s*=\s*(True|not unsafe)\b", call), f"{where}: {call}"
+
+
+def test_unsafe_load_is_opt_in(tmp_path):
+    """A checkpoint holding an arbitrary pickled object is refused without --unsafe-load."""
+    from detr3d import nuscenes_cli
+
+    path = tmp_path / "evil.pth"
+    torch.save({"state_dict": {"w": torch.ones(1)}, "meta": _Pickled()}, path)
+    with pytest.raises(Exception, match="unsafe-load"):
+        nuscenes_cli._load_source(str(path), unsafe=False)
+
+
+class _Pickled:
+    """Any class outside the weights_only allow-list."""

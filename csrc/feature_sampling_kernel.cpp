@@ -285,7 +285,6 @@ inline T sample_plane(const T* plane, const Tap<T>& t, const T* w, int64_t sX, i
 // Forward
 // ---------------------------------------------------------------------------------------------------------
 constexpr int64_t kPlaneChunk = 16;  // channels per plane-kernel task
-constexpr int64_t kPrefetchDistance = 2;  // channels-last: prefetch the taps this many steps ahead
 
 // Below this many multiply-adds an op runs on the calling thread: waking the pool would cost more.
 constexpr int64_t kMinParallelWork = int64_t{1} << 15;
@@ -372,23 +371,6 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Level& l
   return v;
 }
 
-// Prefetch the two pixel pairs (rows y0 and y0 + 1, columns x0 and x0 + 1) a channels-last tap reads.
-template <typename T>
-inline void prefetch_tap_vectors(const SamplingProblem& pr, const std::vector<Level>& levels,
-                                 const std::vector<const T*>& data, const Geometry<T>& geo, int64_t flat) {
-  const int64_t E = static_cast<int64_t>(geo.entries.size()), L = pr.L;
-  if (flat >= E * L) return;
-  const int64_t e = flat / L, l = flat % L;
-  const Entry<T>& en = geo.entries[e];
-  const Level& lv = levels[l];
-  const char* p = reinterpret_cast<const char*>(data[l] + en.b * lv.sB + en.n * lv.sN + geo.taps[geo.tap_of[flat]].offset);
-  const int64_t bytes = (lv.sX + pr.C) * static_cast<int64_t>(sizeof(T)), row = lv.sY * static_cast<int64_t>(sizeof(T));
-  for (int64_t i = 0; i < bytes; i += 64) {
-    __builtin_prefetch(p + i, 0, 3);
-    __builtin_prefetch(p + row + i, 0, 3);
-  }
-}
-
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                            T* out) {
@@ -405,7 +387,6 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
           const int64_t k = geo.tap_of[e * L + l];
-          prefetch_tap_vectors(pr, levels, data, geo, e * L + l + kPrefetchDistance);
           const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data());
           for (int64_t g = 0; g < G; ++g) {
             const int64_t c0 = g * group;

@@ -9,6 +9,8 @@ need ``--checkpoint``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import sys
@@ -19,7 +21,7 @@ from typing import Any
 
 import torch
 
-from detr3d import nuscenes_cli
+from detr3d import distributed, nuscenes_cli
 from detr3d.data.synthetic import DEFAULT_NUM_SAMPLES, SyntheticNuScenes
 from detr3d.engine import (
     CheckpointError,
@@ -77,6 +79,10 @@ def _auto_threads() -> int:
         load = os.getloadavg()[0]
     except OSError:
         load = 0.0
+    # torchrun's processes on this machine share its cores (and each other's load is not yet visible).
+    local_world = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1))
+    if local_world > 1:
+        return max(1, cores // local_world)
     return max(1, min(cores, int(cores - load + 0.5)))
 
 
@@ -562,16 +568,33 @@ def _cmd_visualize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_distributed(args: argparse.Namespace) -> int:
+    """One rank of a `torchrun` job: join the process group, train, leave it (also on errors)."""
+    if args.command != "train":
+        raise UsageError(f"{args.command}: runs in one process; under torchrun only 'train' is distributed")
+    ctx = distributed.init_from_env()
+    try:
+        if not ctx.is_main:  # one rank prints; the others keep quiet (their errors still reach stderr)
+            with contextlib.redirect_stdout(io.StringIO()):
+                return _cmd_train(args)
+        return _cmd_train(args)
+    finally:
+        distributed.shutdown()
+
+
 _COMMANDS = {"train": _cmd_train, "evaluate": _cmd_evaluate, "predict": _cmd_predict, "demo": _cmd_demo}
 _COMMANDS["visualize"] = _cmd_visualize
 _COMMANDS.update(nuscenes_cli.COMMANDS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit code."""
+    """Run the command line; returns the exit code. Under `torchrun`, ``train`` runs as one rank of a
+    distributed job (detr3d.distributed); the other commands refuse to run with WORLD_SIZE > 1."""
     args = _parser().parse_args(argv)
     _set_threads(getattr(args, "threads", None))
     try:
+        if distributed.world_size_from_env() > 1:
+            return _run_distributed(args)
         return _COMMANDS[args.command](args)
     except (CheckpointError, UsageError) as err:
         print(f"detr3d: error: {err}", file=sys.stderr)

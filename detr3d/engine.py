@@ -29,6 +29,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from detr3d import distributed
 from detr3d.boxes import POST_CENTER_RANGE, boxes_to_result_dicts, decode_predictions
 from detr3d.data.synthetic import collate
 from detr3d.data.transforms import TrainAugmentation
@@ -78,7 +79,8 @@ class TrainConfig:
 
     ``total_steps`` is the schedule length (the cosine ends there, training stops there);
     ``warmup_steps`` linear warm-up from ``warmup_ratio * lr``; ``checkpoint_every`` writes last.pth every
-    so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps.
+    so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps;
+    ``dense_weight`` the weight of the auxiliary centre-heatmap loss (used only by models with a dense head).
     """
 
     lr: float = 2e-4
@@ -97,6 +99,7 @@ class TrainConfig:
     photometric: bool = True
     grid_mask: bool = True
     progress: bool = True
+    dense_weight: float = 1.0
 
     def __post_init__(self) -> None:
         positive = ("lr", "total_steps", "batch_size", "log_every", "checkpoint_every")
@@ -104,7 +107,14 @@ class TrainConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
-        for name in ("weight_decay", "backbone_lr_mult", "warmup_steps", "num_workers", "seed"):
+        for name in (
+            "weight_decay",
+            "backbone_lr_mult",
+            "warmup_steps",
+            "num_workers",
+            "seed",
+            "dense_weight",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
@@ -139,8 +149,12 @@ class ModelConfig:
     norm_eval: bool = True
     style: str = "pytorch"
     reference_init: str = "paper"
+    dense_head: bool = False  # the auxiliary image-space loss of detr3d.dense_head (not in the paper)
+    dropout: float = 0.1  # of the decoder layers (attention, cross-attention output, FFN)
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.dropout, int | float) and 0.0 <= self.dropout < 1.0):
+            raise ValueError(f"dropout: expected a number in [0, 1), got {self.dropout!r}")
         if self.reference_init not in REFERENCE_INITS:
             raise ValueError(
                 f"reference_init: expected one of {REFERENCE_INITS}, got {self.reference_init!r}"
@@ -328,16 +342,38 @@ def _mix(*parts: int) -> int:
 
 
 class _SampleStream(torch.utils.data.Sampler[int]):
-    """Endless sample indices: epoch e is a permutation drawn from ``(seed, e)``; starts at sample ``start``."""
+    """Endless sample indices: epoch e is a permutation drawn from ``(seed, e)``; starts at sample ``start``
+    of that global stream.
 
-    def __init__(self, num_samples: int, seed: int, start: int = 0) -> None:
+    With ``world_size`` ranks (the role of DistributedSampler in an endless, exactly resumable stream):
+    each step consumes ``world_size * batch_size`` consecutive samples of the global stream and rank r gets
+    the r-th block of ``batch_size``, so the ranks together see exactly the batches of one process with
+    ``batch_size * world_size``.
+    """
+
+    def __init__(
+        self,
+        num_samples: int,
+        seed: int,
+        start: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        batch_size: int = 1,
+    ) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank: expected 0 <= rank < world_size={world_size}, got {rank}")
         self.num_samples, self.seed, self.start = num_samples, seed, start
+        self.rank, self.world_size, self.batch_size = rank, world_size, batch_size
 
     def __iter__(self) -> Iterator[int]:
         epoch, offset = divmod(self.start, self.num_samples)
+        position = 0  # samples of the global stream since ``start``
         while True:
             gen = torch.Generator().manual_seed(_mix(self.seed, epoch, 0))
-            yield from torch.randperm(self.num_samples, generator=gen)[offset:].tolist()
+            for index in torch.randperm(self.num_samples, generator=gen)[offset:].tolist():
+                if (position // self.batch_size) % self.world_size == self.rank:
+                    yield index
+                position += 1
             epoch, offset = epoch + 1, 0
 
     def __len__(self) -> int:  # pragma: no cover - endless; DataLoader does not need it
@@ -349,6 +385,16 @@ def _targets(batch: dict[str, Any]) -> list[dict[str, torch.Tensor]]:
         {"gt_boxes": b, "gt_labels": lab}
         for b, lab in zip(batch["gt_boxes"], batch["gt_labels"], strict=True)
     ]
+
+
+class _NullLog:
+    """The log of ranks other than 0: writes nothing."""
+
+    def write(self, record: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 class _JsonLog:
@@ -404,10 +450,15 @@ def train(
     ``model_config`` is stored in the checkpoint so `evaluate`/`predict` can rebuild the model;
     ``augmentation`` defaults to `TrainAugmentation.default` with ``cfg.photometric``/``cfg.grid_mask``.
 
+    Under `torchrun` (a process group initialised, see detr3d.distributed) every rank calls this with the
+    same arguments: the model is wrapped in DistributedDataParallel, ``cfg.batch_size`` is per rank, the
+    loss normaliser is reduced over ranks, stops are agreed on by all ranks and only rank 0 writes files.
+
     Raises `NonFiniteLossError` on a NaN/inf loss or gradient norm, before any parameter changes and
     without touching last.pth. Returns step, reason ("completed", "time_budget", "callback"), checkpoint,
     loss, samples_per_s, train_s.
     """
+    ctx = distributed.context()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT_NAME
@@ -443,6 +494,9 @@ def train(
 
     def checkpoint() -> None:
         nonlocal last_saved
+        last_saved = step
+        if not ctx.is_main:
+            return
         payload = {
             "format": CHECKPOINT_FORMAT,
             "model": model.state_dict(),
@@ -457,18 +511,22 @@ def train(
             "rng": {"torch": torch.get_rng_state()},
         }
         save_checkpoint(payload, ckpt_path)
-        last_saved = step
 
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=cfg.batch_size,
-        sampler=_SampleStream(len(dataset), cfg.seed, samples_seen),
+        sampler=_SampleStream(len(dataset), cfg.seed, samples_seen, ctx.rank, ctx.world_size, cfg.batch_size),
         collate_fn=collate,
         num_workers=cfg.num_workers,
         generator=torch.Generator().manual_seed(_mix(cfg.seed, 1)),
     )
     params = [p for group in optimizer.param_groups for p in group["params"]]
-    log = _JsonLog(out / LOG_NAME)
+    forward = model
+    num_reduce = None
+    if ctx.enabled:
+        forward = torch.nn.parallel.DistributedDataParallel(model)
+        num_reduce = distributed.all_reduce_mean
+    log = _JsonLog(out / LOG_NAME) if ctx.is_main else _NullLog()
     log.write(
         {
             "event": "resume" if resume else "start",
@@ -478,37 +536,53 @@ def train(
             "model_config": model_config,
         }
     )
-    bar = tqdm(total=cfg.total_steps, initial=step, disable=not cfg.progress, dynamic_ncols=True, unit="step")
+    bar = tqdm(
+        total=cfg.total_steps,
+        initial=step,
+        disable=not (cfg.progress and ctx.is_main),
+        dynamic_ncols=True,
+        unit="step",
+    )
     reason, loss_value, window_samples, window_s, step_s = "completed", math.nan, 0, 0.0, None
     session_s = 0.0  # training time of this call (the budget); train_s also counts resumed-from runs
     model.train()
     batches = iter(loader)
     try:
         while step < cfg.total_steps:
-            if time_budget_s is not None and session_s + (step_s or 0.0) > time_budget_s:
+            over_budget = time_budget_s is not None and session_s + (step_s or 0.0) > time_budget_s
+            if distributed.all_reduce_max(over_budget):  # every rank stops at the same step
                 reason = "time_budget"
                 break
             t0 = time.perf_counter()
             batch = next(batches)
-            batch = augment(batch, torch.Generator().manual_seed(_mix(cfg.seed, step, 2)))
-            outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+            aug_seed = _mix(cfg.seed, step, 2) if not ctx.enabled else _mix(cfg.seed, step, 2, ctx.rank)
+            batch = augment(batch, torch.Generator().manual_seed(aug_seed))
+            outputs = forward(batch["images"], batch["lidar2img"], batch["image_size"])
             bad = [
                 f"{key}.{i}"
                 for i, o in enumerate(outputs)
                 for key in ("cls_logits", "box_code")
                 if not bool(torch.isfinite(o[key].detach()).all())
             ]
-            if bad:  # checked here: the Hungarian matcher would fail on NaN costs with a less clear error
-                raise NonFiniteLossError(
-                    _nan_message("model output", math.nan, step, bad, ckpt_path, last_saved)
-                )
-            losses = criterion(outputs, _targets(batch))
+            losses, loss_value = {}, math.nan
+            if (
+                not bad
+            ):  # checked first: the Hungarian matcher would fail on NaN costs with a less clear error
+                losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
+                if "dense_logits" in outputs[-1]:
+                    losses["loss_dense"] = _dense_loss(outputs[-1]["dense_logits"], batch, num_reduce)
+                    losses["loss"] = losses["loss"] + cfg.dense_weight * losses["loss_dense"]
+                loss_value = float(losses["loss"].detach())
+            # All ranks raise together (a rank that skipped backward would leave the others in DDP's all-reduce).
+            if distributed.all_reduce_max(bool(bad) or not math.isfinite(loss_value)):
+                if bad:
+                    what, detail = "model output", bad
+                elif not math.isfinite(loss_value):
+                    what, detail = "loss", losses
+                else:
+                    what, detail = "loss of another rank", {"rank": ctx.rank}
+                raise NonFiniteLossError(_nan_message(what, loss_value, step, detail, ckpt_path, last_saved))
             loss = losses["loss"]
-            loss_value = float(loss.detach())
-            if not math.isfinite(loss_value):
-                raise NonFiniteLossError(
-                    _nan_message("loss", loss_value, step, losses, ckpt_path, last_saved)
-                )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
@@ -520,7 +594,7 @@ def train(
             optimizer.step()
             scheduler.step()
             step += 1
-            n = len(batch["gt_boxes"])
+            n = len(batch["gt_boxes"]) * ctx.world_size
             samples_seen += n
             step_s = time.perf_counter() - t0
             train_s += step_s
@@ -530,13 +604,18 @@ def train(
             bar.set_postfix(loss=f"{loss_value:.3f}", lr=f"{lr:.2e}", sps=f"{n / step_s:.2f}")
             if step % cfg.log_every == 0 or step == cfg.total_steps:
                 last = len(outputs) - 1
+                names = {"loss": "loss", "loss_cls": f"loss_cls.{last}", "loss_bbox": f"loss_bbox.{last}"}
+                if "loss_dense" in losses:
+                    names["loss_dense"] = "loss_dense"
+                # Over ranks, the mean of the rank losses is the loss of the combined batch (one normaliser).
+                values = distributed.all_reduce_mean(
+                    torch.stack([losses[k].detach() for k in names.values()])
+                )
                 log.write(
                     {
                         "event": "train",
                         "step": step,
-                        "loss": loss_value,
-                        "loss_cls": float(losses[f"loss_cls.{last}"].detach()),
-                        "loss_bbox": float(losses[f"loss_bbox.{last}"].detach()),
+                        **dict(zip(names, values.tolist(), strict=True)),
                         "lr": lr,
                         "grad_norm": grad_norm,
                         "samples_per_s": window_samples / max(window_s, 1e-9),
@@ -557,7 +636,7 @@ def train(
                     "train_s": train_s,
                     "model": model,
                 }
-                if callback(info):
+                if distributed.all_reduce_max(bool(callback(info))):
                     reason = "callback"
                     break
         if last_saved != step:
@@ -579,6 +658,25 @@ def train(
         "train_s": train_s,
         "samples_per_s": samples_seen / train_s if train_s > 0 else math.nan,
     }
+
+
+def _dense_loss(
+    dense_logits: torch.Tensor,
+    batch: Mapping[str, Any],
+    num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
+    from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
+
+    heatmap, depth, mask = centre_heatmap_targets(
+        batch["gt_boxes"],
+        batch["gt_labels"],
+        batch["lidar2img"],
+        batch["image_size"],
+        dense_logits.shape[-2:],
+        num_classes=dense_logits.shape[2] - 1,
+    )
+    return centre_heatmap_loss(dense_logits, heatmap, depth, mask, num_reduce=num_reduce)
 
 
 def seconds_per_step(model: nn.Module, dataset: Any, batch_size: int = 1, steps: int = 3) -> float:

@@ -13,6 +13,7 @@ from torch import Tensor, nn
 
 from detr3d.backbone import ResNet
 from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
+from detr3d.dense_head import CentreHeatmapHead
 from detr3d.head import Detr3DHead, Sampler
 from detr3d.neck import FPN
 
@@ -30,9 +31,18 @@ class Detr3D(nn.Module):
             head at the paper's feature sizes is faster too (the op's NCHW backward is several times slower
             than its channels-last one). Only tiny images (64x96) favour NCHW (~10%). Hence the default;
             the flag can be flipped at any time (it converts the conv weights).
+        dense_head: optional auxiliary `CentreHeatmapHead` (not in the paper; see detr3d.dense_head). It runs
+            only in training mode; its logits are returned as ``dense_logits`` in the last layer's dict.
     """
 
-    def __init__(self, backbone: ResNet, neck: FPN, head: Detr3DHead, channels_last: bool = True) -> None:
+    def __init__(
+        self,
+        backbone: ResNet,
+        neck: FPN,
+        head: Detr3DHead,
+        channels_last: bool = True,
+        dense_head: CentreHeatmapHead | None = None,
+    ) -> None:
         super().__init__()
         if neck.num_outs != head.num_levels:
             raise ValueError(f"neck.num_outs={neck.num_outs} must equal head.num_levels={head.num_levels}")
@@ -43,6 +53,7 @@ class Detr3D(nn.Module):
         self.backbone = backbone
         self.neck = neck
         self.head = head
+        self.dense_head = dense_head
         self.channels_last = channels_last
 
     @property
@@ -56,6 +67,8 @@ class Detr3D(nn.Module):
         fmt = torch.channels_last if value else torch.contiguous_format
         self.backbone.to(memory_format=fmt)
         self.neck.to(memory_format=fmt)
+        if self.dense_head is not None:
+            self.dense_head.to(memory_format=fmt)
         self._channels_last = bool(value)
 
     def _check_images(self, images: Tensor) -> None:
@@ -79,10 +92,15 @@ class Detr3D(nn.Module):
         self, images: Tensor, lidar2img: Tensor, image_size: Sequence[float] | None = None
     ) -> list[dict[str, Tensor]]:
         """images (B, N, 3, H, W); lidar2img (B, N, 4, 4); image_size (H, W) the matrices project into
-        (None: the images' own H, W) -> per-layer dicts (see `Detr3DHead.forward`)."""
+        (None: the images' own H, W) -> per-layer dicts (see `Detr3DHead.forward`); in training mode with a
+        dense head, the last dict also holds ``dense_logits`` (B, N, K + 1, H_f, W_f)."""
         if image_size is None:
             image_size = tuple(images.shape[-2:])
-        return self.head(self.extract_features(images), lidar2img, image_size)
+        feats = self.extract_features(images)
+        outputs = self.head(feats, lidar2img, image_size)
+        if self.dense_head is not None and self.training:
+            outputs[-1]["dense_logits"] = self.dense_head(feats)
+        return outputs
 
     @torch.no_grad()
     def predict(
@@ -115,9 +133,12 @@ def build_detr3d(
     num_classes: int = 10,
     num_cams: int = 6,
     channels_last: bool = True,
+    dense_head: bool = False,
+    dropout: float = 0.1,
 ) -> Detr3D:
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
-    ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries)."""
+    ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
+    the auxiliary `CentreHeatmapHead` on the stride-8 level (training only; not in the paper)."""
     backbone = ResNet(depth, out_indices=(0, 1, 2, 3), frozen_stages=frozen_stages, norm=norm, style=style)
     neck = FPN(backbone.out_channels, out_channels=embed_dims, start_level=1, num_outs=4)
     head = Detr3DHead(
@@ -128,6 +149,8 @@ def build_detr3d(
         num_cams=num_cams,
         num_levels=4,
         num_points=num_points,
+        dropout=dropout,
         sampler=sampler,
     )
-    return Detr3D(backbone, neck, head, channels_last=channels_last)
+    dense = CentreHeatmapHead(embed_dims, num_classes) if dense_head else None
+    return Detr3D(backbone, neck, head, channels_last=channels_last, dense_head=dense)

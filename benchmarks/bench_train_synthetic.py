@@ -1,5 +1,6 @@
-"""The demo's learning curve: train the CPU configuration on the embedded dataset for a wall-clock budget,
-evaluating on the val split every few minutes of training.
+"""The demo's learning curve: train the demo's configuration (model, data, schedule, precision of
+``detr3d demo``) on the embedded dataset for a wall-clock budget, evaluating on the val split every few
+minutes of training.
 
 Prints and writes (JSON) rows of (minutes of training, samples seen, mAP, NDS, car AP@2m). The schedule
 (cosine over ``total_steps``) is fitted to the whole budget as in ``detr3d demo``, so the intermediate
@@ -18,8 +19,17 @@ from pathlib import Path
 
 import torch
 
+from detr3d.cli import DEMO_IMAGE_SCALE, DEMO_TRAIN, demo_precision
 from detr3d.data.synthetic import SyntheticNuScenes
-from detr3d.engine import ModelConfig, TrainConfig, build_model, evaluate_model, seconds_per_step, train
+from detr3d.engine import (
+    PRECISIONS,
+    ModelConfig,
+    TrainConfig,
+    build_model,
+    evaluate_model,
+    seconds_per_step,
+    train,
+)
 
 
 def main() -> None:
@@ -27,30 +37,24 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=20.0, help="training budget (default 20)")
     p.add_argument("--eval-every", type=float, default=4.0, help="minutes of training between evaluations")
     p.add_argument("--val-samples", type=int, default=150, help="val samples per evaluation (default 150)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the box is shared)")
-    p.add_argument("--lr", type=float, default=2e-4)
-    p.add_argument("--backbone-lr-mult", type=float, default=1.0)
-    p.add_argument("--queries", type=int, default=300)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--image-scale", type=float, default=DEMO_IMAGE_SCALE, help="default: the demo's")
+    p.add_argument("--precision", choices=PRECISIONS, help="default: the demo's choice for this CPU")
+    p.add_argument("--no-dense-head", action="store_true", help="without the auxiliary centre-heatmap loss")
     p.add_argument("--out", default="runs/bench_train_synthetic")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
     out = Path(args.out)
-    train_set = SyntheticNuScenes("train")
-    val_set = SyntheticNuScenes("val", num_samples=args.val_samples)
-    model_cfg = ModelConfig.cpu_demo(num_queries=args.queries)
+    train_set = SyntheticNuScenes("train", image_scale=args.image_scale)
+    val_set = SyntheticNuScenes("val", num_samples=args.val_samples, image_scale=args.image_scale)
+    model_cfg = ModelConfig.cpu_demo(dense_head=not args.no_dense_head)
     torch.manual_seed(0)
     model = build_model(model_cfg)
     budget = args.minutes * 60.0
-    steps = max(1, int(budget / seconds_per_step(model, train_set)))
-    cfg = TrainConfig(
-        lr=args.lr,
-        backbone_lr_mult=args.backbone_lr_mult,
-        total_steps=steps,
-        warmup_steps=min(500, max(1, steps // 10)),
-        checkpoint_every=max(1, steps // 4),
-        progress=False,
-    )
+    precision = args.precision or demo_precision()
+    steps = max(1, int(budget / seconds_per_step(model, train_set, precision=precision)))
+    cfg = TrainConfig(**{**DEMO_TRAIN, "total_steps": steps, "precision": precision, "progress": False})
     print(f"schedule: {steps} steps for {args.minutes:g} min; evaluating every {args.eval_every:g} min")
     rows: list[dict] = []
 
@@ -72,7 +76,12 @@ def main() -> None:
             flush=True,
         )
         out.mkdir(parents=True, exist_ok=True)
-        payload = {"model_config": asdict(model_cfg), "train_config": asdict(cfg), "rows": rows}
+        payload = {
+            "model_config": asdict(model_cfg),
+            "train_config": asdict(cfg),
+            "image_scale": args.image_scale,
+            "rows": rows,
+        }
         (out / "learning_curve.json").write_text(json.dumps(payload, indent=1))
 
     next_eval = args.eval_every * 60.0
@@ -84,7 +93,14 @@ def main() -> None:
             next_eval += args.eval_every * 60.0
 
     summary = train(
-        model, train_set, cfg, out, time_budget_s=budget, callback=callback, model_config=model_cfg
+        model,
+        train_set,
+        cfg,
+        out,
+        time_budget_s=budget,
+        callback=callback,
+        model_config=model_cfg,
+        fit_schedule_to_budget=True,
     )
     if not rows or rows[-1]["samples_seen"] != summary["samples_seen"]:
         record(summary["train_s"] / 60.0, summary["samples_seen"])

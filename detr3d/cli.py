@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import os
@@ -24,6 +25,7 @@ import torch
 from detr3d import distributed, nuscenes_cli
 from detr3d.data.synthetic import DEFAULT_NUM_SAMPLES, SyntheticNuScenes
 from detr3d.engine import (
+    PRECISIONS,
     CheckpointError,
     ModelConfig,
     NonFiniteLossError,
@@ -198,6 +200,14 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--augment", action="store_true", help="demo: photometric distortion and GridMask on")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        help="float32 (default) or bfloat16: CPU autocast of the forward (the sampling op and losses in float32)",
+    )
+    g.add_argument(
+        "--tensorboard", action="store_true", help="also write TensorBoard scalars to OUT/tensorboard"
+    )
 
 
 def _add_threads(p: argparse.ArgumentParser) -> None:
@@ -305,6 +315,7 @@ def _train_config(args: argparse.Namespace, base: dict[str, Any], total_steps: i
         ("num_workers", "num_workers"),
         ("log_every", "log_every"),
         ("checkpoint_every", "checkpoint_every"),
+        ("precision", "precision"),
     ):
         if getattr(args, flag) is not None:
             values[key] = getattr(args, flag)
@@ -316,6 +327,8 @@ def _train_config(args: argparse.Namespace, base: dict[str, Any], total_steps: i
         values["photometric"] = values["grid_mask"] = False
     if args.augment:
         values["photometric"] = values["grid_mask"] = True
+    if args.tensorboard:
+        values["tensorboard"] = True
     values["progress"] = not args.quiet
     return TrainConfig.from_dict(values)
 
@@ -410,6 +423,17 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def demo_precision() -> str:
+    """bfloat16 autocast where the CPU computes bfloat16 natively (AVX512-BF16 or AMX: measured 1.3x per
+    step at the demo's image size and 2.2x at twice the size), else float32 (emulated bfloat16 is slower)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            flags = f.read()
+    except OSError:
+        return "float32"
+    return "bfloat16" if ("avx512_bf16" in flags or "amx_bf16" in flags) else "float32"
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     _check_positive(args, ("minutes", "image_scale", "num_samples", "val_samples", "batch_size", "lr"))
     out = Path(args.out)
@@ -421,15 +445,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     torch.manual_seed(seed)
     model = build_model(model_cfg)
     budget = args.minutes * 60.0
-    per_step = seconds_per_step(model, train_set, args.batch_size or 1)
+    cfg = _train_config(args, {**DEMO_TRAIN, "precision": demo_precision()}, None)
+    per_step = seconds_per_step(model, train_set, cfg.batch_size, precision=cfg.precision)
     steps = max(1, int(budget / per_step))
-    cfg = _train_config(args, DEMO_TRAIN, steps)
+    cfg = dataclasses.replace(cfg, total_steps=steps)
     print(
         f"demo: {model_cfg.depth}-layer ResNet, {model_cfg.num_queries} queries, {model_cfg.num_layers} layers, "
-        f"images {train_set.image_size}, {torch.get_num_threads()} threads; ~{per_step:.2f} s/step "
-        f"-> schedule of {steps} steps for {args.minutes:g} min"
+        f"images {train_set.image_size}, {cfg.precision}, {torch.get_num_threads()} threads; "
+        f"~{per_step:.2f} s/step -> schedule of ~{steps} steps for {args.minutes:g} min (refitted as it runs)"
     )
-    summary = train(model, train_set, cfg, out, time_budget_s=budget, model_config=model_cfg)
+    summary = train(
+        model, train_set, cfg, out, time_budget_s=budget, model_config=model_cfg, fit_schedule_to_budget=True
+    )
+    cfg = dataclasses.replace(cfg, total_steps=summary["total_steps"])
     print(
         f"trained {summary['step']} steps ({summary['samples_seen']} samples, {summary['reason']}) in "
         f"{summary['train_s'] / 60:.1f} min: {summary['samples_per_s']:.2f} samples/s"

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -60,6 +61,7 @@ CHECKPOINT_NAME = "last.pth"
 LOG_NAME = "log.jsonl"
 CHECKPOINT_FORMAT = "detr3d-train-v1"
 REFERENCE_INITS = ("paper", "uniform")
+PRECISIONS = ("float32", "bfloat16")
 
 
 class CheckpointError(RuntimeError):
@@ -80,7 +82,10 @@ class TrainConfig:
     ``total_steps`` is the schedule length (the cosine ends there, training stops there);
     ``warmup_steps`` linear warm-up from ``warmup_ratio * lr``; ``checkpoint_every`` writes last.pth every
     so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps;
-    ``dense_weight`` the weight of the auxiliary centre-heatmap loss (used only by models with a dense head).
+    ``dense_weight`` the weight of the auxiliary centre-heatmap loss (used only by models with a dense head);
+    ``precision`` "bfloat16" runs the forward under CPU autocast (convolutions and linears in bfloat16, the
+    sampling op and the losses in float32; parameters, gradients and optimiser state stay float32);
+    ``tensorboard`` also writes the log's scalars to ``out_dir/tensorboard`` (needs the tensorboard package).
     """
 
     lr: float = 2e-4
@@ -100,8 +105,12 @@ class TrainConfig:
     grid_mask: bool = True
     progress: bool = True
     dense_weight: float = 1.0
+    precision: str = "float32"
+    tensorboard: bool = False
 
     def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
         positive = ("lr", "total_steps", "batch_size", "log_every", "checkpoint_every")
         for name in positive:
             value = getattr(self, name)
@@ -164,8 +173,10 @@ class ModelConfig:
     def cpu_demo(cls, **overrides: Any) -> ModelConfig:
         """The demo's smaller DETR3D, trained from scratch on 1-2 CPU cores: ResNet-18 (no frozen stages,
         BatchNorm in train mode), 150 queries, 3 decoder layers, 128 dims, query priors spread over the BEV
-        range (``reference_init="uniform"``). Same architecture as the paper's, only smaller; chosen by
-        short measured runs (loss and metric after 4 minutes)."""
+        range (``reference_init="uniform"``), and the auxiliary centre-heatmap loss (``dense_head``: it
+        stands in for the FCOS3D-pretrained backbone the paper starts from; 8 minutes of training reach
+        mAP 0.012 / NDS 0.105 with it against 0.0008 / 0.043 without). Same detector as the paper's, only
+        smaller; chosen by short measured runs."""
         values: dict[str, Any] = dict(
             depth=18,
             num_queries=150,
@@ -175,6 +186,7 @@ class ModelConfig:
             norm="batch",
             norm_eval=False,
             reference_init="uniform",
+            dense_head=True,
         )
         values.update(overrides)
         return cls(**values)
@@ -387,6 +399,50 @@ def _targets(batch: dict[str, Any]) -> list[dict[str, torch.Tensor]]:
     ]
 
 
+class _TensorBoardLog:
+    """The numeric fields of the "train" records as TensorBoard scalars (``train/loss`` ...) per step."""
+
+    def __init__(self, path: Path) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError as err:
+            raise ImportError(
+                "tensorboard: TrainConfig.tensorboard / --tensorboard needs the tensorboard package "
+                f"(pip install tensorboard); {err}"
+            ) from err
+        self.writer = SummaryWriter(log_dir=str(path))
+
+    def write(self, record: dict[str, Any]) -> None:
+        if record.get("event") != "train":
+            return
+        for key, value in record.items():
+            if (
+                key not in ("event", "step", "time")
+                and isinstance(value, int | float)
+                and math.isfinite(value)
+            ):
+                self.writer.add_scalar(f"train/{key}", value, record["step"])
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class _Logs:
+    """Every record to each of several logs."""
+
+    def __init__(self, *logs: Any) -> None:
+        self.logs = logs
+
+    def write(self, record: dict[str, Any]) -> None:
+        for log in self.logs:
+            log.write(record)
+
+    def close(self) -> None:
+        for log in self.logs:
+            log.close()
+
+
 class _NullLog:
     """The log of ranks other than 0: writes nothing."""
 
@@ -438,6 +494,7 @@ def train(
     model_config: ModelConfig | Mapping[str, Any] | None = None,
     augmentation: TrainAugmentation | None = None,
     criterion: nn.Module | None = None,
+    fit_schedule_to_budget: bool = False,
 ) -> dict[str, Any]:
     """Train ``model`` on ``dataset`` up to ``cfg.total_steps`` optimiser steps; returns a summary dict.
 
@@ -449,6 +506,10 @@ def train(
     with ``info`` = step, loss, lr, samples_seen, train_s, model; a truthy return stops (and saves).
     ``model_config`` is stored in the checkpoint so `evaluate`/`predict` can rebuild the model;
     ``augmentation`` defaults to `TrainAugmentation.default` with ``cfg.photometric``/``cfg.grid_mask``.
+    ``fit_schedule_to_budget`` (with ``time_budget_s``): re-estimate ``total_steps`` from the measured step
+    time as training goes (after 10, 25, 50, 100 steps, then every 100), so that the warm-up + cosine
+    schedule ends when the budget does even if the machine is slower or faster than a probe said; the
+    checkpoint stores the refitted schedule.
 
     Under `torchrun` (a process group initialised, see detr3d.distributed) every rank calls this with the
     same arguments: the model is wrapped in DistributedDataParallel, ``cfg.batch_size`` is per rank, the
@@ -459,6 +520,10 @@ def train(
     loss, samples_per_s, train_s.
     """
     ctx = distributed.context()
+    if fit_schedule_to_budget:
+        if time_budget_s is None:
+            raise ValueError("fit_schedule_to_budget: needs time_budget_s")
+        cfg = dataclasses.replace(cfg)  # refitted below; the caller's config is left alone
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT_NAME
@@ -526,7 +591,15 @@ def train(
     if ctx.enabled:
         forward = torch.nn.parallel.DistributedDataParallel(model)
         num_reduce = distributed.all_reduce_mean
-    log = _JsonLog(out / LOG_NAME) if ctx.is_main else _NullLog()
+    log: Any = _NullLog()
+    if ctx.is_main:
+        log = _JsonLog(out / LOG_NAME)
+        if cfg.tensorboard:
+            try:
+                log = _Logs(log, _TensorBoardLog(out / "tensorboard"))
+            except ImportError:
+                log.close()
+                raise
     log.write(
         {
             "event": "resume" if resume else "start",
@@ -545,6 +618,7 @@ def train(
     )
     reason, loss_value, window_samples, window_s, step_s = "completed", math.nan, 0, 0.0, None
     session_s = 0.0  # training time of this call (the budget); train_s also counts resumed-from runs
+    session_steps, refit_at = 0, 10
     model.train()
     batches = iter(loader)
     try:
@@ -557,7 +631,7 @@ def train(
             batch = next(batches)
             aug_seed = _mix(cfg.seed, step, 2) if not ctx.enabled else _mix(cfg.seed, step, 2, ctx.rank)
             batch = augment(batch, torch.Generator().manual_seed(aug_seed))
-            outputs = forward(batch["images"], batch["lidar2img"], batch["image_size"])
+            outputs = _forward(forward, batch, cfg.precision)
             bad = [
                 f"{key}.{i}"
                 for i, o in enumerate(outputs)
@@ -568,10 +642,7 @@ def train(
             if (
                 not bad
             ):  # checked first: the Hungarian matcher would fail on NaN costs with a less clear error
-                losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
-                if "dense_logits" in outputs[-1]:
-                    losses["loss_dense"] = _dense_loss(outputs[-1]["dense_logits"], batch, num_reduce)
-                    losses["loss"] = losses["loss"] + cfg.dense_weight * losses["loss_dense"]
+                losses = _losses(outputs, batch, criterion, cfg.dense_weight, num_reduce)
                 loss_value = float(losses["loss"].detach())
             # All ranks raise together (a rank that skipped backward would leave the others in DDP's all-reduce).
             if distributed.all_reduce_max(bool(bad) or not math.isfinite(loss_value)):
@@ -594,6 +665,7 @@ def train(
             optimizer.step()
             scheduler.step()
             step += 1
+            session_steps += 1
             n = len(batch["gt_boxes"]) * ctx.world_size
             samples_seen += n
             step_s = time.perf_counter() - t0
@@ -625,6 +697,11 @@ def train(
                     }
                 )
                 window_samples, window_s = 0, 0.0
+            if fit_schedule_to_budget and session_steps == refit_at:
+                cfg.total_steps = _fitted_total_steps(step, session_steps, session_s, time_budget_s)
+                bar.total = cfg.total_steps
+                bar.refresh()
+                refit_at = {10: 25, 25: 50, 50: 100}.get(refit_at, refit_at + 100)
             if step % cfg.checkpoint_every == 0:
                 checkpoint()
             if callback is not None:
@@ -651,6 +728,7 @@ def train(
         del batches
     return {
         "step": step,
+        "total_steps": cfg.total_steps,
         "reason": reason,
         "checkpoint": str(ckpt_path),
         "loss": loss_value,
@@ -658,6 +736,38 @@ def train(
         "train_s": train_s,
         "samples_per_s": samples_seen / train_s if train_s > 0 else math.nan,
     }
+
+
+def _fitted_total_steps(step: int, session_steps: int, session_s: float, budget_s: float) -> int:
+    """The schedule length that ends with the budget at the measured mean step time; the same on all ranks
+    (the slowest rank's time decides: every rank waits for it in the gradient all-reduce anyway)."""
+    per_step = distributed.all_reduce_max(session_s / session_steps)
+    return max(step + 1, step + int(max(budget_s - session_s, 0.0) / per_step))
+
+
+def _forward(model: nn.Module, batch: Mapping[str, Any], precision: str) -> list[dict[str, torch.Tensor]]:
+    """The model's per-layer outputs for a batch; with ``precision="bfloat16"`` under autocast, returned in
+    float32 so that matching and losses run in float32."""
+    with torch.autocast(batch["images"].device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+        outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+    if precision != "float32":
+        outputs = [{k: v.float() for k, v in o.items()} for o in outputs]
+    return outputs
+
+
+def _losses(
+    outputs: list[dict[str, torch.Tensor]],
+    batch: Mapping[str, Any],
+    criterion: nn.Module,
+    dense_weight: float,
+    num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> dict[str, torch.Tensor]:
+    """The set loss of every layer, plus the dense head's loss when the model has one; total in "loss"."""
+    losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
+    if "dense_logits" in outputs[-1]:
+        losses["loss_dense"] = _dense_loss(outputs[-1]["dense_logits"], batch, num_reduce)
+        losses["loss"] = losses["loss"] + dense_weight * losses["loss_dense"]
+    return losses
 
 
 def _dense_loss(
@@ -679,20 +789,34 @@ def _dense_loss(
     return centre_heatmap_loss(dense_logits, heatmap, depth, mask, num_reduce=num_reduce)
 
 
-def seconds_per_step(model: nn.Module, dataset: Any, batch_size: int = 1, steps: int = 3) -> float:
-    """Estimated wall time of one training step: the median of ``steps`` forward + backward passes on a copy
-    of the model (after one warm-up pass), plus 5% for the optimiser step, data and augmentation. Used to
-    fit a schedule (``total_steps``) into a time budget."""
+def seconds_per_step(
+    model: nn.Module,
+    dataset: Any,
+    batch_size: int = 1,
+    steps: int = 3,
+    precision: str = "float32",
+    augmentation: TrainAugmentation | None = None,
+) -> float:
+    """Estimated wall time of one training step: the median of ``steps`` whole steps (loading the batch,
+    augmentation, forward in ``precision``, losses, backward, clipping, an AdamW step) on a copy of the
+    model, after one warm-up step. Used to fit a schedule (``total_steps``) into a time budget."""
     probe = copy.deepcopy(model).train()
     criterion = SetCriterion()
-    batch = collate([dataset[i % len(dataset)] for i in range(batch_size)])
+    optimizer = build_optimizer(probe, TrainConfig())
+    augment = augmentation or TrainAugmentation.default(False, False)
+    params = [p for group in optimizer.param_groups for p in group["params"]]
     times = []
-    for _ in range(steps + 1):
+    for i in range(steps + 1):
         t0 = time.perf_counter()
-        outputs = probe(batch["images"], batch["lidar2img"], batch["image_size"])
-        criterion(outputs, _targets(batch))["loss"].backward()
+        batch = collate([dataset[(i * batch_size + j) % len(dataset)] for j in range(batch_size)])
+        batch = augment(batch, torch.Generator().manual_seed(i))
+        losses = _losses(_forward(probe, batch, precision), batch, criterion, 1.0)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(params, 35.0)
+        optimizer.step()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:])) * 1.05
+    return float(np.median(times[1:]))
 
 
 def _nan_message(

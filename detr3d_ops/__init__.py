@@ -15,7 +15,7 @@ from detr3d_ops import (
     _registration,  # noqa: F401  (registers fake kernels and autograd)
     reference,
 )
-from detr3d_ops._validation import normalize
+from detr3d_ops._validation import autocast_to_float32, normalize
 from detr3d_ops.shared import SharedFeatures
 
 __all__ = ["SharedFeatures", "feature_sampling", "reference"]
@@ -45,9 +45,15 @@ def feature_sampling(
 
     Returns:
         out (B, Q, C) and mask (B, Q, N, P) bool (True where the projection is valid).
+
+    Computes in float32 or float64 (all tensors of one dtype). Under autocast (mixed precision), bfloat16
+    and float16 inputs are computed in float32 and the outputs are float32 (autocast's float32 policy).
     """
     shared = feats if isinstance(feats, SharedFeatures) else None
     levels = shared.inputs if shared is not None else feats
+    if shared is None and isinstance(levels, list | tuple):
+        levels = autocast_to_float32(levels)
+    reference_points, lidar2img, weights = autocast_to_float32([reference_points, lidar2img, weights])
     args = normalize(levels, reference_points, lidar2img, image_size, pc_range, weights, eps)
     if args.feats[0].device.type != "cpu":
         return reference._sample(args)

@@ -195,3 +195,20 @@ def normalize(
         eps=_positive_finite("eps", eps),
         grouped_weights=grouped,
     )
+
+
+_LOW_PRECISION = (torch.bfloat16, torch.float16)
+
+
+def autocast_to_float32(values: Sequence[object]) -> list[object]:
+    """Autocast's float32 policy for the op: under autocast (mixed precision) bfloat16/float16 tensors are
+    computed in float32, the op's lowest precision; the cast is differentiable, so their gradients come
+    back in their own dtype. Outside autocast, and for anything but tensors, nothing changes (the checks
+    then name the argument)."""
+
+    def low(t: object) -> bool:
+        return isinstance(t, torch.Tensor) and t.dtype in _LOW_PRECISION
+
+    if not any(low(t) and torch.is_autocast_enabled(t.device.type) for t in values):
+        return list(values)
+    return [t.float() if low(t) else t for t in values]

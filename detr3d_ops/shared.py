@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import torch
 
-from detr3d_ops._validation import SamplingArgs, check_tensors
+from detr3d_ops._validation import SamplingArgs, autocast_to_float32, check_tensors
 
 
 class SharedFeatures:
@@ -30,7 +30,7 @@ class SharedFeatures:
             raise TypeError(
                 f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
             )
-        self.inputs = tuple(feats)
+        self.inputs = tuple(autocast_to_float32(feats))
         if not self.inputs:
             raise ValueError("feats: expected at least one feature level, got an empty sequence")
         # The op reads dense levels; the shared gradient buffers take exactly their strides.

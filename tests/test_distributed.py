@@ -38,9 +38,12 @@ def _take(stream: _SampleStream, count: int) -> list[int]:
 @pytest.mark.parametrize("world_size,batch_size,start", [(2, 1, 0), (2, 2, 0), (3, 2, 12), (2, 3, 7 * 6)])
 def test_sample_stream_ranks_together_give_the_combined_batches(world_size, batch_size, start):
     steps = 9  # crosses an epoch boundary of the 10-sample dataset
-    combined = _take(_SampleStream(10, 5, start, 0, 1, batch_size * world_size), steps * batch_size * world_size)
+    combined = _take(
+        _SampleStream(10, 5, start, 0, 1, batch_size * world_size), steps * batch_size * world_size
+    )
     per_rank = [
-        _take(_SampleStream(10, 5, start, r, world_size, batch_size), steps * batch_size) for r in range(world_size)
+        _take(_SampleStream(10, 5, start, r, world_size, batch_size), steps * batch_size)
+        for r in range(world_size)
     ]
     for s in range(steps):
         expected = combined[s * batch_size * world_size : (s + 1) * batch_size * world_size]

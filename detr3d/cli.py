@@ -49,7 +49,11 @@ SUBMISSION_META = {
     "use_external": False,
 }
 DEFAULT_IMAGE_SCALE = 0.14  # SyntheticNuScenes' default
-DEMO_IMAGE_SCALE = 0.1  # the demo's: 160x90 images (padded 160x96), ~2x the steps of 0.14 in the same time
+#: The demo's image scale: 320x180 images (padded 320x192) where the CPU computes bfloat16 natively (a step
+#: then costs about what 160x90 costs in float32, and objects have 4x the pixels: mAP after 8 minutes 0.019
+#: against 0.012), else 160x90 (padded 160x96), ~2x the steps of the dataset's default 0.14 in the same time.
+DEMO_IMAGE_SCALE = 0.1
+DEMO_IMAGE_SCALE_BF16 = 0.2
 #: The demo's training defaults (measured on the 2-core box with short runs): from scratch the
 #: backbone gets the full lr, a higher lr (1e-3) and a short warm-up leave DETR's class-prior phase sooner,
 #: and no augmentation (GridMask/photometric distortion slow early learning; ``--augment`` turns it on).
@@ -178,7 +182,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--image-scale",
         type=float,
-        help=f"dataset image scale (default {DEFAULT_IMAGE_SCALE}; demo {DEMO_IMAGE_SCALE})",
+        help=f"dataset image scale (default {DEFAULT_IMAGE_SCALE}; demo {DEMO_IMAGE_SCALE_BF16} with native "
+        f"bfloat16, else {DEMO_IMAGE_SCALE})",
     )
     g.add_argument("--num-samples", type=int, help=f"train samples (default {DEFAULT_NUM_SAMPLES['train']})")
     g.add_argument("--batch-size", type=int, help="samples per step (default 1)")
@@ -270,7 +275,7 @@ def _parser() -> argparse.ArgumentParser:
     )
 
     p = sub.add_parser("demo", help="train within a time budget, then evaluate on the val split")
-    p.add_argument("--minutes", type=float, default=15.0, help="training time budget (default 15)")
+    p.add_argument("--minutes", type=float, default=20.0, help="training time budget (default 20)")
     p.add_argument("--out", default="runs/demo", help="run directory: last.pth, log.jsonl, metrics.json")
     p.add_argument("--val-samples", type=int, help=f"val samples (default {DEFAULT_NUM_SAMPLES['val']})")
     _add_model_args(p)
@@ -374,7 +379,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     dataset = _dataset_of(args, split, num_samples, args.image_scale if nuscenes else scale, cfg.seed)
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
-    _write_run_config(args, out, model_cfg, cfg, dataset, split)
+    if distributed.context().is_main:  # under torchrun, one writer
+        _write_run_config(args, out, model_cfg, cfg, dataset, split)
     summary = train(
         model, dataset, cfg, out, resume=args.resume, time_budget_s=args.time_budget, model_config=model_cfg
     )
@@ -438,14 +444,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _check_positive(args, ("minutes", "image_scale", "num_samples", "val_samples", "batch_size", "lr"))
     out = Path(args.out)
     model_cfg = _model_config(args)
-    scale = args.image_scale or DEMO_IMAGE_SCALE
+    precision = args.precision or demo_precision()
+    scale = args.image_scale or (DEMO_IMAGE_SCALE_BF16 if precision == "bfloat16" else DEMO_IMAGE_SCALE)
     seed = args.seed or 0
     train_set = _dataset("train", args.num_samples, scale, seed)
     val_set = _dataset("val", args.val_samples, scale, seed)
     torch.manual_seed(seed)
     model = build_model(model_cfg)
     budget = args.minutes * 60.0
-    cfg = _train_config(args, {**DEMO_TRAIN, "precision": demo_precision()}, None)
+    cfg = _train_config(args, {**DEMO_TRAIN, "precision": precision}, None)
     per_step = seconds_per_step(model, train_set, cfg.batch_size, precision=cfg.precision)
     steps = max(1, int(budget / per_step))
     cfg = dataclasses.replace(cfg, total_steps=steps)
@@ -540,7 +547,8 @@ def _cmd_train_config(args: argparse.Namespace) -> int:
     conf = dataclasses.replace(conf, model=model_cfg, data=data, train=cfg, run=run)
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_config(conf, out / CONFIG_NAME)
+    if distributed.context().is_main:  # under torchrun, one writer
+        save_config(conf, out / CONFIG_NAME)
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg)
     summary = train(model, dataset, cfg, out, time_budget_s=run.time_budget_s, model_config=model_cfg)

@@ -639,9 +639,8 @@ def train(
                 if not bool(torch.isfinite(o[key].detach()).all())
             ]
             losses, loss_value = {}, math.nan
-            if (
-                not bad
-            ):  # checked first: the Hungarian matcher would fail on NaN costs with a less clear error
+            # Outputs are checked first: the Hungarian matcher would fail on NaN costs less clearly.
+            if not bad:
                 losses = _losses(outputs, batch, criterion, cfg.dense_weight, num_reduce)
                 loss_value = float(losses["loss"].detach())
             # All ranks raise together (a rank that skipped backward would leave the others in DDP's all-reduce).

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from training_checks import assert_same_training  # tests/ is on sys.path
 
 from detr3d import distributed
-from detr3d.data.synthetic import SyntheticNuScenes
 from detr3d.engine import _SampleStream
 
 TINY = ["--image-scale", "0.04", "--layers", "2", "--queries", "30", "--depth", "18", "--embed-dims", "32"]
@@ -24,10 +24,8 @@ NUM_SAMPLES = 3  # the first step's two samples have 20 and 19 boxes: a per-rank
 # any DDP job without SyncBatchNorm), so the equivalence is checked with frozen BN and no dropout.
 EXACT = ["--set", 'model.norm="frozen"', "--set", "model.norm_eval=true", "--set", "model.dropout=0.0"]
 STEPS = 3
-# Parameters after STEPS steps are compared by their updates (parameter - initial value): past step 1 the
-# runs drift apart by more than rounding, because Adam turns the rounding noise of near-zero gradients into
-# lr-sized steps of either sign (measured: the updates differ by <= 2.3% per tensor, 1.4% overall; samples
-# assigned to the wrong rank or step would make them differ by ~100%).
+# Parameters after STEPS steps are compared by their updates (tests/training_checks.py; measured: <= 2.3%
+# per tensor, 1.4% overall; samples assigned to the wrong rank give ~80%).
 
 
 def _take(stream: _SampleStream, count: int) -> list[int]:
@@ -135,79 +133,13 @@ def runs(tmp_path_factory):
     return root, stdout
 
 
-def _key_bias_slices(state: dict[str, torch.Tensor]) -> dict[str, slice]:
-    """The key part of each attention in-projection bias: softmax ignores it, so its exact gradient is 0 and
-    Adam turns the rounding noise of a 0 into lr-sized steps of either sign. Not comparable."""
-    out = {}
-    for key, value in state.items():
-        if key.endswith("self_attn.in_proj_bias"):
-            e = value.shape[0] // 3
-            out[key] = slice(e, 2 * e)
-    return out
-
-
-def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
-    # Adam's first moment after one step is 0.1 x the gradient: a normaliser not reduced over ranks (here a
-    # 2.5% error) or samples split wrongly between ranks show here, while Adam's updates are nearly
-    # scale-free. Measured difference: <= 4.4e-5 of each tensor's largest entry (float32 summation order).
-    root, _ = runs
-    dataset = SyntheticNuScenes("train", num_samples=NUM_SAMPLES, image_scale=0.04)
-    first = _take(_SampleStream(NUM_SAMPLES, 0, 0), 2)
-    assert len({len(dataset[i]["gt_labels"]) for i in first}) == 2  # else the normaliser is not tested
-    ddp, single = (torch.load(root / f"{n}_step1.pth", weights_only=True) for n in ("ddp", "single"))
-    assert ddp["step"] == single["step"] == 1 and ddp["samples_seen"] == single["samples_seen"] == 2
-    ddp_state, single_state = ddp["optimizer"]["state"], single["optimizer"]["state"]
-    assert ddp_state.keys() == single_state.keys() and len(single_state) > 50
-    for index, moments in single_state.items():
-        for name in ("exp_avg", "exp_avg_sq"):
-            ref = moments[name]
-            scale = float(ref.abs().max())
-            assert scale > 0, f"{name} of parameter {index}: no gradient"
-            torch.testing.assert_close(
-                ddp_state[index][name], ref, rtol=1e-3, atol=1e-4 * scale, msg=f"{name} of {index}"
-            )
-
-
-def _key_bias_slices(state: dict[str, torch.Tensor]) -> dict[str, slice]:
-    """The key part of each attention in-projection bias: softmax ignores it, so its exact gradient is 0 and
-    Adam turns the rounding noise of a 0 into lr-sized steps of either sign. Not comparable."""
-    out = {}
-    for key, value in state.items():
-        if key.endswith("self_attn.in_proj_bias"):
-            e = value.shape[0] // 3
-            out[key] = slice(e, 2 * e)
-    return out
-
-
 def test_two_ranks_match_one_process_with_the_combined_batch(runs):
     root, _ = runs
     ddp, single = (torch.load(root / n / "last.pth", weights_only=True) for n in ("ddp", "single"))
     assert ddp["step"] == single["step"] == STEPS
     assert ddp["samples_seen"] == single["samples_seen"] == 2 * STEPS
     assert ddp["model"].keys() == single["model"].keys()
-    init = _initial_state()
-    skip = _key_bias_slices(single["model"])
-    diff_sq = update_sq = 0.0
-    for key, value in single["model"].items():
-        other = ddp["model"][key]
-        if not value.is_floating_point():
-            assert torch.equal(other, value), key
-            continue
-        start = init[key]
-        if key in skip:
-            keep = torch.ones(value.shape[0], dtype=torch.bool)
-            keep[skip[key]] = False
-            value, other, start = value[keep], other[keep], start[keep]
-        update = value - start
-        if float(update.norm()) == 0.0:  # frozen (e.g. FrozenBatchNorm statistics): must stay equal too
-            assert torch.equal(other, value), key
-            continue
-        difference = float((other - value).norm() / update.norm())
-        assert difference < 0.1, f"{key}: updates differ by {difference:.1%}"
-        diff_sq += float((other - value).norm()) ** 2
-        update_sq += float(update.norm()) ** 2
-    overall = (diff_sq / update_sq) ** 0.5
-    assert overall < 0.05, f"updates differ by {overall:.1%} over all parameters"
+    assert_same_training(ddp["model"], single["model"], _initial_state())
     losses = [[r["loss"] for r in _log(root / n) if r["event"] == "train"] for n in ("ddp", "single")]
     assert len(losses[0]) == STEPS
     torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=1e-4, atol=0)

@@ -3,12 +3,14 @@ prediction/ground-truth dicts, and the training augmentation (GridMask, photomet
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
+from training_checks import assert_same_training  # tests/ is on sys.path
 
 from detr3d import engine
 from detr3d.backbone import ResNet
@@ -141,15 +143,8 @@ def test_load_checkpoint_errors_name_the_file(tmp_path):
 def test_resume_continues_exactly(tmp_path, tiny_data):
     cfg = _cfg()
     straight = _tiny_model()
+    initial = {k: v.clone() for k, v in straight.state_dict().items()}
     train(straight, tiny_data, cfg, tmp_path / "a", model_config=TINY)
-    # Two identical runs in one process differ by up to ~5e-5 in the weights after 5 steps (float rounding
-    # that is not reproducible run to run, source not pinned down); resuming must stay within that noise.
-    again = _tiny_model()
-    train(again, tiny_data, cfg, tmp_path / "c", model_config=TINY)
-    noise = max(
-        (x - y).abs().max().item()
-        for x, y in zip(straight.state_dict().values(), again.state_dict().values(), strict=True)
-    )
 
     first = _tiny_model()
     summary = train(first, tiny_data, cfg, tmp_path / "b", callback=lambda info: info["step"] == 3)
@@ -162,9 +157,17 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
     torch.manual_seed(999)  # and the RNG state too
     summary = train(resumed, tiny_data, cfg, tmp_path / "b", resume=True)
     assert summary["step"] == 5 and summary["reason"] == "completed"
-    a, b = straight.state_dict(), resumed.state_dict()
-    for name in a:
-        torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=max(1e-4, 4 * noise), msg=name)
+    # Not bitwise: identical runs differ by BLAS alignment noise amplified by Adam (tests/training_checks.py).
+    assert_same_training(resumed.state_dict(), straight.state_dict(), initial)
+    # Resuming from a fresh optimiser (Adam moments lost) is what this must tell apart from a good resume.
+    lost = _tiny_model()
+    train(lost, tiny_data, dataclasses.replace(cfg, total_steps=3), tmp_path / "d")
+    fresh = dict(load_checkpoint(tmp_path / "d" / "last.pth"))
+    fresh["optimizer"] = build_optimizer(lost, cfg).state_dict()
+    save_checkpoint(fresh, tmp_path / "d" / "last.pth")
+    train(lost, tiny_data, cfg, tmp_path / "d", resume=True)
+    with pytest.raises(AssertionError, match="updates differ"):
+        assert_same_training(lost.state_dict(), straight.state_dict(), initial)
     opt_a = load_checkpoint(tmp_path / "a" / "last.pth")["optimizer"]
     opt_b = load_checkpoint(tmp_path / "b" / "last.pth")["optimizer"]
     assert [g["lr"] for g in opt_a["param_groups"]] == pytest.approx([g["lr"] for g in opt_b["param_groups"]])

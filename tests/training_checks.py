@@ -1,0 +1,58 @@
+"""Comparing two training runs that should be the same run.
+
+Bitwise equality is not available: the CPU BLAS behind nn.Linear returns results that depend on the memory
+alignment of its operands (measured: every few identical runs in one process, the first Linear of the head
+already differs in the last bit), and Adam turns such noise in near-zero gradients into lr-sized steps of
+either sign. So runs are compared by their updates (state - initial state): equal runs differ by a few
+percent at most, a real difference (other samples, another schedule, a lost optimiser state) by far more.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def key_bias_slices(state: dict[str, torch.Tensor]) -> dict[str, slice]:
+    """The key part of each attention in-projection bias: softmax ignores it, so its exact gradient is 0 and
+    all its updates are amplified rounding noise. Not comparable."""
+    out = {}
+    for key, value in state.items():
+        if key.endswith("self_attn.in_proj_bias"):
+            e = value.shape[0] // 3
+            out[key] = slice(e, 2 * e)
+    return out
+
+
+def assert_same_training(
+    got: dict[str, torch.Tensor],
+    expected: dict[str, torch.Tensor],
+    initial: dict[str, torch.Tensor],
+    per_tensor: float = 0.1,
+    overall: float = 0.05,
+) -> float:
+    """Model state dicts ``got`` and ``expected`` trained from ``initial``: integer buffers equal, float
+    tensors whose update is zero equal, every other tensor's update within ``per_tensor`` (relative norm)
+    and all updates together within ``overall``. Returns the overall relative difference."""
+    assert got.keys() == expected.keys()
+    skip = key_bias_slices(expected)
+    diff_sq = update_sq = 0.0
+    for key, value in expected.items():
+        other, start = got[key], initial[key]
+        if not value.is_floating_point():
+            assert torch.equal(other, value), key
+            continue
+        if key in skip:
+            keep = torch.ones(value.shape[0], dtype=torch.bool)
+            keep[skip[key]] = False
+            value, other, start = value[keep], other[keep], start[keep]
+        update = float((value - start).norm())
+        if update == 0.0:  # frozen (e.g. FrozenBatchNorm statistics): must stay equal too
+            assert torch.equal(other, value), key
+            continue
+        difference = float((other - value).norm())
+        assert difference < per_tensor * update, f"{key}: updates differ by {difference / update:.1%}"
+        diff_sq += difference**2
+        update_sq += update**2
+    total = (diff_sq / update_sq) ** 0.5
+    assert total < overall, f"updates differ by {total:.1%} over all tensors"
+    return total

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from detr3d.cli import DEMO_IMAGE_SCALE, DEMO_TRAIN, demo_precision
+from detr3d.cli import DEMO_IMAGE_SCALE, DEMO_IMAGE_SCALE_BF16, DEMO_TRAIN, demo_precision
 from detr3d.data.synthetic import SyntheticNuScenes
 from detr3d.engine import (
     PRECISIONS,
@@ -38,7 +38,7 @@ def main() -> None:
     p.add_argument("--eval-every", type=float, default=4.0, help="minutes of training between evaluations")
     p.add_argument("--val-samples", type=int, default=150, help="val samples per evaluation (default 150)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--image-scale", type=float, default=DEMO_IMAGE_SCALE, help="default: the demo's")
+    p.add_argument("--image-scale", type=float, help="default: the demo's for this CPU and precision")
     p.add_argument("--precision", choices=PRECISIONS, help="default: the demo's choice for this CPU")
     p.add_argument("--no-dense-head", action="store_true", help="without the auxiliary centre-heatmap loss")
     p.add_argument("--out", default="runs/bench_train_synthetic")
@@ -46,16 +46,21 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     out = Path(args.out)
+    precision = args.precision or demo_precision()
+    if args.image_scale is None:
+        args.image_scale = DEMO_IMAGE_SCALE_BF16 if precision == "bfloat16" else DEMO_IMAGE_SCALE
     train_set = SyntheticNuScenes("train", image_scale=args.image_scale)
     val_set = SyntheticNuScenes("val", num_samples=args.val_samples, image_scale=args.image_scale)
     model_cfg = ModelConfig.cpu_demo(dense_head=not args.no_dense_head)
     torch.manual_seed(0)
     model = build_model(model_cfg)
     budget = args.minutes * 60.0
-    precision = args.precision or demo_precision()
     steps = max(1, int(budget / seconds_per_step(model, train_set, precision=precision)))
     cfg = TrainConfig(**{**DEMO_TRAIN, "total_steps": steps, "precision": precision, "progress": False})
-    print(f"schedule: {steps} steps for {args.minutes:g} min; evaluating every {args.eval_every:g} min")
+    print(
+        f"images {train_set.image_size}, {precision}; schedule: ~{steps} steps for {args.minutes:g} min "
+        f"(refitted as it runs); evaluating every {args.eval_every:g} min"
+    )
     rows: list[dict] = []
 
     def record(minutes: float, samples_seen: int) -> None:

@@ -198,6 +198,11 @@ def add_dataset_args(p: argparse.ArgumentParser) -> None:
         choices=("pytorch", "caffe"),
         help="image normalisation (default pytorch; caffe for the converted R101 checkpoint)",
     )
+    g.add_argument(
+        "--skip-bad-samples",
+        action="store_true",
+        help="drop samples with missing images and replace undecodable ones (counted; default: an error)",
+    )
 
 
 def dataset_from_args(args: argparse.Namespace, split: str, image_scale: float | None = None) -> Any:
@@ -211,4 +216,5 @@ def dataset_from_args(args: argparse.Namespace, split: str, image_scale: float |
         split,
         image_scale=image_scale,
         normalization=getattr(args, "normalization", None) or "pytorch",
+        skip_bad_samples=bool(getattr(args, "skip_bad_samples", False)),
     )

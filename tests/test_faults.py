@@ -218,3 +218,13 @@ def test_unsafe_load_is_opt_in(tmp_path):
 
 class _Pickled:
     """Any class outside the weights_only allow-list."""
+
+
+def test_skip_bad_samples_is_a_command_line_flag(root):
+    from detr3d import nuscenes_cli
+    from detr3d.cli import _parser
+
+    base = ["train", "--data", "nuscenes", "--root", str(root), "--version", VERSION]
+    for flags, expected in (([], False), (["--skip-bad-samples"], True)):
+        args = _parser().parse_args([*base, *flags])
+        assert nuscenes_cli.dataset_from_args(args, SPLIT).skip_bad_samples is expected

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -175,6 +176,38 @@ def peak_memory(which: str, cfg: Config) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+#: Process-wide allocator settings the forward+backward is also measured under (each in a fresh process,
+#: they act at start-up). Its floor is page faults of fresh memory: glibc hands blocks above 32 MB back to
+#: the kernel on free, so every feature gradient (142 MB for level 0) is faulted in again. Transparent huge
+#: pages make the faults 512x rarer; a raised mmap threshold keeps freed blocks in the heap for reuse.
+ALLOCATORS: dict[str, dict[str, str]] = {
+    "huge pages (THP_MEM_ALLOC_ENABLE=1)": {"THP_MEM_ALLOC_ENABLE": "1"},
+    "heap reuse (MALLOC_MMAP_THRESHOLD_=4G, MALLOC_TRIM_THRESHOLD_=16G)": {
+        "MALLOC_MMAP_THRESHOLD_": str(4 << 30),
+        "MALLOC_TRIM_THRESHOLD_": str(16 << 30),
+    },
+}
+
+
+def _allocator_probe(layout: str, reps: int, warmup: int) -> None:
+    """Child-process body of `allocator_run`: op, chain and floor of one forward+backward (ms), as JSON."""
+    p = make_problem(Config(layout=layout))
+    fns = {
+        "op": forward_backward(detr3d_ops.feature_sampling, p, True),
+        "chain": forward_backward(reference.feature_sampling, p, True),
+        "floor": floor(p),
+    }
+    print(json.dumps(interleaved(fns, reps, warmup)))
+
+
+def allocator_run(env: dict[str, str], layout: str, threads: int, reps: int, warmup: int) -> dict:
+    """`_allocator_probe` in a fresh process with ``env`` added to the environment."""
+    cmd = [sys.executable, __file__, "--allocator-probe", layout, str(reps), str(warmup)]
+    child_env = {**os.environ, **env, "OMP_NUM_THREADS": str(threads)}
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=child_env)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def ratio(chain: dict[str, float], op: dict[str, float]) -> float:
     return chain["median"] / op["median"]
 
@@ -187,9 +220,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", help="write all measurements to this file")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--memory-probe", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--allocator-probe", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_probe:
         _memory_probe(*args.memory_probe)
+        return
+    if args.allocator_probe:
+        layout, probe_reps, probe_warmup = args.allocator_probe
+        _allocator_probe(layout, int(probe_reps), int(probe_warmup))
         return
     reps, warmup = (3, 1) if args.quick else (15, 3)
     threads = [max(args.threads)] if args.quick else args.threads
@@ -304,6 +342,30 @@ def main(argv: list[str] | None = None) -> None:
                 f" {t['op']['median']:10.2f} {t['chain']['median']:10.2f}"
             )
             record("scaling (frozen features)", cfg, nthreads, t, p, ns_per_tap_forward=per_tap)
+    print()
+
+    nthreads = max(threads)
+    print(f"== forward+backward under allocator settings ({nthreads} threads, fresh process each)")
+    for name, env in ALLOCATORS.items():
+        for layout in layouts[:1] if args.quick else layouts:
+            t = allocator_run(env, layout, nthreads, reps, warmup)
+            over = t["op"]["median"] / t["floor"]["median"]
+            print(
+                f"  {name} [{layout}]: op {t['op']['median']:.1f} ms, chain {t['chain']['median']:.1f} ms "
+                f"({ratio(t['chain'], t['op']):.1f}x), floor {t['floor']['median']:.1f} ms, op/floor {over:.2f}"
+            )
+            rows.append(
+                {
+                    "section": "allocator",
+                    "allocator": name,
+                    "env": env,
+                    "layout": layout,
+                    "threads": nthreads,
+                    "timings_ms": t,
+                    "ratio": ratio(t["chain"], t["op"]),
+                    "op_over_floor": over,
+                }
+            )
     print()
 
     print("== peak resident memory of one forward+backward (fresh process each)")

@@ -89,6 +89,10 @@ def centre_heatmap_targets(
         boxes, labels = boxes[keep], gt_labels[b].to(device)[keep]
         if len(boxes) == 0:
             continue
+        if int(labels.min()) < 0 or int(labels.max()) >= num_classes:
+            raise ValueError(
+                f"gt_labels[{b}]: expected class indices in [0, {num_classes}), got {labels.tolist()}"
+            )
         points = torch.cat((boxes[:, None, :3], box_corners(boxes)), dim=1)  # (M, 9, 3): centre, corners
         homo = torch.cat((points, torch.ones_like(points[..., :1])), dim=-1)
         cam = torch.einsum("nij,mkj->nmki", lidar2img[b], homo)  # (N, M, 9, 4)

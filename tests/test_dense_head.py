@@ -91,6 +91,11 @@ def test_loss_vanishes_for_perfect_logits_and_uses_the_normaliser():
     torch.testing.assert_close(doubled, plain / 2)
 
 
+def test_targets_reject_labels_outside_the_classes():
+    with pytest.raises(ValueError, match=r"gt_labels\[0\]"):
+        _targets([_box(20.0, 0.0, 0.0)], [10])
+
+
 def test_loss_rejects_mismatched_predictions():
     heatmap, depth, mask = _targets([_box(20.0, 0.0, 0.0)], [0])
     with pytest.raises(ValueError, match="prediction"):

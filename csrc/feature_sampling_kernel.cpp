@@ -15,7 +15,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #include "feature_sampling.h"
 
@@ -637,6 +642,42 @@ void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Leve
   }
 }
 
+// A feature gradient shaped (and strided) like ``f``, uninitialised. Large ones are mapped directly with
+// transparent huge pages requested: the backward's cost is dominated by faulting in these fresh pages (189 MB
+// at the paper's configuration, ~46k 4 KiB faults at ~1.4 us each here); 2 MiB pages make the faults 512x
+// rarer (measured: what PyTorch's THP_MEM_ALLOC_ENABLE=1 gives every allocation, for these tensors only).
+// DETR3D_HUGE_PAGES=0 in the environment turns this off (PyTorch's allocator then serves them).
+bool huge_page_gradients() {
+  static const bool enabled = [] {
+    const char* value = std::getenv("DETR3D_HUGE_PAGES");
+    return value == nullptr || std::strcmp(value, "0") != 0;
+  }();
+  return enabled;
+}
+
+at::Tensor empty_gradient_like(const at::Tensor& f) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr size_t kHuge = size_t(2) << 20;
+  if (!huge_page_gradients()) return at::empty_like(f, at::MemoryFormat::Preserve);
+  const at::Tensor layout = at::empty_like(f, f.options().device(at::kMeta), at::MemoryFormat::Preserve);
+  int64_t extent = 1;  // elements spanned by the strides (dense result: numel)
+  for (int64_t d = 0; d < layout.dim(); ++d) extent += (layout.size(d) - 1) * layout.stride(d);
+  const size_t bytes = layout.numel() == 0 ? 0 : size_t(extent) * f.element_size();
+  if (bytes >= 2 * kHuge) {
+    const size_t mapped = bytes + kHuge;  // room to start on a 2 MiB boundary
+    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (base != MAP_FAILED) {
+      auto* aligned = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(kHuge - 1));
+      madvise(aligned, bytes, MADV_HUGEPAGE);  // advice only: without THP these are ordinary pages
+      return at::from_blob(
+          aligned, layout.sizes(), layout.strides(), [base, mapped](void*) { munmap(base, mapped); },
+          f.options());
+    }
+  }
+#endif
+  return at::empty_like(f, at::MemoryFormat::Preserve);
+}
+
 template <typename T>
 SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& grad_out,
                                  const GradientRequest& req, const std::vector<at::Tensor>* accumulate_into) {
@@ -651,7 +692,7 @@ SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& gr
     for (const at::Tensor& g : *accumulate_into) grad_ptrs.push_back(g.data_ptr<T>());
   } else if (req.feats) {
     for (const at::Tensor& f : pr.feats) {
-      out.feats.push_back(at::empty_like(f, at::MemoryFormat::Preserve));  // every element written below
+      out.feats.push_back(empty_gradient_like(f));  // every element written below
       grad_ptrs.push_back(out.feats.back().data_ptr<T>());
     }
   }

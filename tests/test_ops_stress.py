@@ -245,3 +245,30 @@ def test_level_beyond_2_31_elements_feature_gradient(channels_last):
     finally:
         del problem
         buffer.close()
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_large_feature_gradients_in_huge_page_mappings_equal_the_reference(layout):
+    """Gradients of 4 MiB and more are mapped by the op itself (2 MiB aligned, huge pages advised); they
+    must be ordinary tensors: equal to the reference, in the input's layout, usable by autograd's sums."""
+    p = op.rig_problem(
+        scale=0.5, levels=2, Q=200, C=32, weights="5d", dtype=torch.float32, seed=5, visible=0.7
+    )
+    if layout == "channels_last":
+        p = op.relayout(p, "channels_last")
+    big = p.feats[0]
+    assert big.numel() * big.element_size() >= 4 << 20
+    grads = {}
+    for name, fn in (("op", feature_sampling), ("reference", reference.feature_sampling)):
+        q = p.leaves()
+        out, _ = fn(**q.kwargs())
+        (out.square().sum() + out.sum()).backward()  # two uses of out: autograd adds into the same buffer
+        grads[name] = [f.grad for f in q.feats]
+    g = grads["op"][0]
+    if os.environ.get("DETR3D_HUGE_PAGES", "1") != "0":
+        assert g.data_ptr() % (2 << 20) == 0  # the huge-page path was taken
+    assert g.stride() == big.stride()
+    for a, b in zip(grads["op"], grads["reference"], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    g.add_(1.0)  # writable, and freeing it later unmaps it (exercised when the test ends)
+    del grads, g

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from detr3d.cli import DEMO_IMAGE_SCALE, DEMO_IMAGE_SCALE_BF16, DEMO_TRAIN, demo_precision
+from detr3d.cli import DEMO_TRAIN, demo_image_scale, demo_precision
 from detr3d.data.synthetic import SyntheticNuScenes
 from detr3d.engine import (
     PRECISIONS,
@@ -48,7 +48,7 @@ def main() -> None:
     out = Path(args.out)
     precision = args.precision or demo_precision()
     if args.image_scale is None:
-        args.image_scale = DEMO_IMAGE_SCALE_BF16 if precision == "bfloat16" else DEMO_IMAGE_SCALE
+        args.image_scale = demo_image_scale(precision)
     train_set = SyntheticNuScenes("train", image_scale=args.image_scale)
     val_set = SyntheticNuScenes("val", num_samples=args.val_samples, image_scale=args.image_scale)
     model_cfg = ModelConfig.cpu_demo(dense_head=not args.no_dense_head)

@@ -440,12 +440,17 @@ def demo_precision() -> str:
     return "bfloat16" if ("avx512_bf16" in flags or "amx_bf16" in flags) else "float32"
 
 
+def demo_image_scale(precision: str) -> float:
+    """The demo's image scale for a training precision (see DEMO_IMAGE_SCALE_BF16)."""
+    return DEMO_IMAGE_SCALE_BF16 if precision == "bfloat16" else DEMO_IMAGE_SCALE
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     _check_positive(args, ("minutes", "image_scale", "num_samples", "val_samples", "batch_size", "lr"))
     out = Path(args.out)
     model_cfg = _model_config(args)
     precision = args.precision or demo_precision()
-    scale = args.image_scale or (DEMO_IMAGE_SCALE_BF16 if precision == "bfloat16" else DEMO_IMAGE_SCALE)
+    scale = args.image_scale or demo_image_scale(precision)
     seed = args.seed or 0
     train_set = _dataset("train", args.num_samples, scale, seed)
     val_set = _dataset("val", args.val_samples, scale, seed)

@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from training_checks import read_log  # tests/ is on sys.path
 
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.cli import main
@@ -35,7 +36,7 @@ def trained(tmp_path_factory):
     ckpt = torch.load(out / "last.pth", weights_only=True)
     assert ckpt["step"] == 2 and ckpt["model_config"]["num_queries"] == 20
     assert ckpt["dataset"]["image_scale"] == 0.04
-    lines = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    lines = read_log(out)
     assert [r["event"] for r in lines] == ["start", "train", "stop", "resume", "train", "stop"]
     return out
 

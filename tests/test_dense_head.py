@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from training_checks import read_log  # tests/ is on sys.path
 
 from detr3d.dense_head import CentreHeatmapHead, centre_heatmap_loss, centre_heatmap_targets
 from detr3d.engine import ModelConfig, TrainConfig, build_model, train
@@ -127,8 +128,7 @@ def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path):
     with torch.random.fork_rng():
         train(model, data, cfg, tmp_path)
     assert not torch.equal(model.dense_head.out.weight, before)  # trained by its loss
-    import json
 
-    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    rows = read_log(tmp_path)
     dense = [r["loss_dense"] for r in rows if r["event"] == "train"]
     assert len(dense) == 2 and all(math.isfinite(v) and v > 0 for v in dense)

@@ -4,7 +4,6 @@ trains on the combined batch; only rank 0 writes; the rank-sharded sample stream
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import subprocess
@@ -13,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from training_checks import assert_same_training  # tests/ is on sys.path
+from training_checks import assert_same_training, read_log  # tests/ is on sys.path
 
 from detr3d import distributed
 from detr3d.engine import _SampleStream
@@ -140,7 +139,7 @@ def test_two_ranks_match_one_process_with_the_combined_batch(runs):
     assert ddp["samples_seen"] == single["samples_seen"] == 2 * STEPS
     assert ddp["model"].keys() == single["model"].keys()
     assert_same_training(ddp["model"], single["model"], _initial_state())
-    losses = [[r["loss"] for r in _log(root / n) if r["event"] == "train"] for n in ("ddp", "single")]
+    losses = [[r["loss"] for r in read_log(root / n) if r["event"] == "train"] for n in ("ddp", "single")]
     assert len(losses[0]) == STEPS
     torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=1e-4, atol=0)
 
@@ -148,7 +147,7 @@ def test_two_ranks_match_one_process_with_the_combined_batch(runs):
 def test_only_rank_zero_writes_and_prints(runs):
     root, stdout = runs
     assert sorted(p.name for p in (root / "ddp").iterdir()) == ["config.json", "last.pth", "log.jsonl"]
-    events = [r["event"] for r in _log(root / "ddp")]
+    events = [r["event"] for r in read_log(root / "ddp")]
     assert events == ["start", "train", "stop", "resume", *["train"] * (STEPS - 1), "stop"]
     assert stdout.count("samples/s; checkpoint") == 1
 
@@ -159,10 +158,6 @@ def test_non_train_commands_refuse_torchrun(monkeypatch, capsys):
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert main(["demo", "--minutes", "0.01"]) == 2
     assert "only 'train' is distributed" in capsys.readouterr().err
-
-
-def _log(run: Path) -> list[dict]:
-    return [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
 
 
 def _initial_state() -> dict[str, torch.Tensor]:

@@ -3,7 +3,6 @@ package is there and a clear error when it is not, and `--resume` after the trai
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -14,6 +13,7 @@ import types
 import op_problems as op  # tests/ is on sys.path (pytest rootdir-relative import)
 import pytest
 import torch
+from training_checks import read_log  # tests/ is on sys.path
 
 import detr3d_ops
 from detr3d.data.synthetic import SyntheticNuScenes
@@ -129,7 +129,7 @@ def test_tensorboard_gets_the_logged_scalars(tmp_path, data, monkeypatch):
     train(build_model(TINY), data, _cfg(tensorboard=True), tmp_path)
     (writer,) = _FakeWriter.instances
     assert writer.log_dir == str(tmp_path / "tensorboard") and writer.closed
-    logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    logged = read_log(tmp_path)
     losses = {r["step"]: r["loss"] for r in logged if r["event"] == "train"}
     assert {(s, v) for tag, v, s in writer.scalars if tag == "train/loss"} == set(losses.items())
     assert {tag for tag, _, _ in writer.scalars} >= {"train/lr", "train/grad_norm", "train/samples_per_s"}
@@ -158,7 +158,7 @@ def test_resume_after_the_process_is_killed(tmp_path):
     deadline = time.monotonic() + 300
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            rows = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+            rows = read_log(log) if log.exists() else []
             if any(r["event"] == "train" and r["step"] >= every + 1 for r in rows):
                 break
             time.sleep(0.005)
@@ -167,7 +167,7 @@ def test_resume_after_the_process_is_killed(tmp_path):
     finally:
         proc.kill()
         proc.wait()
-    killed_at = max(json.loads(line)["step"] for line in log.read_text().splitlines())
+    killed_at = max(r["step"] for r in read_log(log))
     ckpt = torch.load(out / "last.pth", weights_only=True)
     saved = ckpt["step"]
     assert saved % every == 0 and every <= saved <= killed_at < steps
@@ -180,7 +180,7 @@ def test_resume_after_the_process_is_killed(tmp_path):
         timeout=300,
     )
     assert done.returncode == 0, done.stderr
-    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    rows = read_log(log)
     resume = next(i for i, r in enumerate(rows) if r["event"] == "resume")
     assert rows[resume]["step"] == saved
     after = [r for r in rows[resume:] if r["event"] == "train"]

@@ -9,7 +9,18 @@ percent at most, a real difference (other samples, another schedule, a lost opti
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import torch
+
+
+def read_log(path: Path) -> list[dict]:
+    """The records of a training run's log.jsonl (a run directory or the file itself)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "log.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()]
 
 
 def key_bias_slices(state: dict[str, torch.Tensor]) -> dict[str, slice]:

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from training_checks import assert_same_training, read_log  # tests/ is on sys.path
+from training_checks import assert_same_moments, assert_same_training, read_log  # tests/ is on sys.path
 
 from detr3d import distributed
+from detr3d.data.synthetic import SyntheticNuScenes
 from detr3d.engine import _SampleStream
 
 TINY = ["--image-scale", "0.04", "--layers", "2", "--queries", "30", "--depth", "18", "--embed-dims", "32"]
@@ -130,6 +131,20 @@ def runs(tmp_path_factory):
         done = _run([*launcher, "-m", "detr3d", *_resume_args(run, STEPS)], root)
         stdout = stdout or done.stdout
     return root, stdout
+
+
+def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
+    # Adam's moments after one step are 0.1 x the gradient and 0.001 x its square: a normaliser not reduced
+    # over ranks (here a 2.5% error) or samples split wrongly between ranks show here, while Adam's updates
+    # are nearly scale-free.
+    root, _ = runs
+    dataset = SyntheticNuScenes("train", num_samples=NUM_SAMPLES, image_scale=0.04)
+    first = _take(_SampleStream(NUM_SAMPLES, 0, 0), 2)
+    assert len({len(dataset[i]["gt_labels"]) for i in first}) == 2  # else the normaliser is not tested
+    ddp, single = (torch.load(root / f"{n}_step1.pth", weights_only=True) for n in ("ddp", "single"))
+    assert ddp["step"] == single["step"] == 1 and ddp["samples_seen"] == single["samples_seen"] == 2
+    assert len(single["optimizer"]["state"]) > 50
+    assert_same_moments(ddp["optimizer"]["state"], single["optimizer"]["state"], 1e-3)
 
 
 def test_two_ranks_match_one_process_with_the_combined_batch(runs):

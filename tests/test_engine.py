@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
-from training_checks import assert_same_training  # tests/ is on sys.path
+from training_checks import assert_same_moments, assert_same_training  # tests/ is on sys.path
 
 from detr3d import engine
 from detr3d.backbone import ResNet
@@ -171,9 +171,8 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
     opt_a = load_checkpoint(tmp_path / "a" / "last.pth")["optimizer"]
     opt_b = load_checkpoint(tmp_path / "b" / "last.pth")["optimizer"]
     assert [g["lr"] for g in opt_a["param_groups"]] == pytest.approx([g["lr"] for g in opt_b["param_groups"]])
-    for key in opt_a["state"]:  # Adam's moments carried over (to the same noise as the parameters)
-        a, b = opt_a["state"][key]["exp_avg_sq"], opt_b["state"][key]["exp_avg_sq"]
-        torch.testing.assert_close(b, a, rtol=0.05, atol=0.01 * float(a.abs().max()))
+    assert_same_moments(opt_b["state"], opt_a["state"], 0.05)  # carried over, to the parameters' noise
+    for key in opt_a["state"]:
         assert float(opt_a["state"][key]["step"]) == float(opt_b["state"][key]["step"]) == 5
     log = (tmp_path / "b" / "log.jsonl").read_text().splitlines()
     assert '"event": "resume"' in log[-4] or any('"event": "resume"' in line for line in log)

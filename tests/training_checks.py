@@ -67,3 +67,25 @@ def assert_same_training(
     total = (diff_sq / update_sq) ** 0.5
     assert total < overall, f"updates differ by {total:.1%} over all tensors"
     return total
+
+
+def assert_same_moments(
+    got: dict, expected: dict, relative: float, names: tuple[str, ...] = ("exp_avg", "exp_avg_sq")
+) -> float:
+    """Adam states (``optimizer.state_dict()["state"]``) ``got`` and ``expected`` hold the same moments:
+    per parameter and moment, the difference's norm within ``relative`` of the expected moment's norm (a
+    norm, not elementwise: rounding noise moves single near-zero entries by large factors). Returns the
+    largest relative difference."""
+    assert got.keys() == expected.keys() and len(expected) > 0
+    worst = 0.0
+    for index, moments in expected.items():
+        for name in names:
+            ref, other = moments[name], got[index][name]
+            scale = float(ref.norm())
+            if scale == 0.0:  # no gradient yet (e.g. behind a zero-initialised layer): none in both
+                assert not other.any(), f"{name} of parameter {index}: expected 0"
+                continue
+            difference = float((other - ref).norm()) / scale
+            assert difference <= relative, f"{name} of parameter {index} differs by {difference:.2e}"
+            worst = max(worst, difference)
+    return worst

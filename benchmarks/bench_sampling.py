@@ -186,6 +186,12 @@ ALLOCATORS: dict[str, dict[str, str]] = {
         "MALLOC_MMAP_THRESHOLD_": str(4 << 30),
         "MALLOC_TRIM_THRESHOLD_": str(16 << 30),
     },
+    # The op maps its large gradients itself (huge pages); with heap reuse it gains by not doing so.
+    "heap reuse, op without its own mapping (DETR3D_HUGE_PAGES=0)": {
+        "MALLOC_MMAP_THRESHOLD_": str(4 << 30),
+        "MALLOC_TRIM_THRESHOLD_": str(16 << 30),
+        "DETR3D_HUGE_PAGES": "0",
+    },
 }
 
 

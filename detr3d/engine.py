@@ -160,8 +160,18 @@ class ModelConfig:
     reference_init: str = "paper"
     dense_head: bool = False  # the auxiliary image-space loss of detr3d.dense_head (not in the paper)
     dropout: float = 0.1  # of the decoder layers (attention, cross-attention output, FFN)
+    # extra queries from the dense head's heatmap peaks (detr3d.proposals; not in the paper)
+    proposal_queries: int = 0
 
     def __post_init__(self) -> None:
+        if (
+            isinstance(self.proposal_queries, bool)
+            or not isinstance(self.proposal_queries, int)
+            or self.proposal_queries < 0
+        ):
+            raise ValueError(f"proposal_queries: expected a non-negative int, got {self.proposal_queries!r}")
+        if self.proposal_queries and not self.dense_head:
+            raise ValueError("proposal_queries: needs dense_head=true (the proposals are its heatmap peaks)")
         if not (isinstance(self.dropout, int | float) and 0.0 <= self.dropout < 1.0):
             raise ValueError(f"dropout: expected a number in [0, 1), got {self.dropout!r}")
         if self.reference_init not in REFERENCE_INITS:

@@ -9,7 +9,7 @@ Detr3DCrossAtten / Detr3DHead. One extra, optional feature: ``num_points > 1`` (
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -252,6 +252,7 @@ class Detr3DHead(nn.Module):
         num_heads: int = 8,
         feedforward_dims: int = 512,
         dropout: float = 0.1,
+        num_proposals: int = 0,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -261,6 +262,8 @@ class Detr3DHead(nn.Module):
         ):
             if value < 1:
                 raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        if not isinstance(num_proposals, int) or num_proposals < 0:
+            raise ValueError(f"num_proposals: expected a non-negative int, got {num_proposals!r}")
         if code_size < 5:
             raise ValueError(f"code_size: expected >= 5 (cx, cy, log w, log l, cz, ...), got {code_size!r}")
         self.num_classes = num_classes
@@ -272,6 +275,16 @@ class Detr3DHead(nn.Module):
         self.pc_range = _check_pc_range(pc_range)
         self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 3)
+        self.num_proposals = num_proposals
+        if num_proposals:  # queries given per sample (detr3d.proposals): content from the class, position
+            # from the point, encoded as the cross-attention encodes reference points
+            self.proposal_content = nn.Embedding(num_classes, embed_dims)
+            self.proposal_position = nn.Sequential(
+                nn.Linear(3, embed_dims),
+                nn.LayerNorm(embed_dims),
+                nn.ReLU(inplace=True),
+                nn.Linear(embed_dims, embed_dims),
+            )
         self.layers = nn.ModuleList(
             DecoderLayer(
                 Detr3DCrossAttention(
@@ -285,6 +298,12 @@ class Detr3DHead(nn.Module):
         )
         self.cls_branches = nn.ModuleList(_cls_branch(embed_dims, num_classes) for _ in range(num_layers))
         self.reg_branches = nn.ModuleList(_reg_branch(embed_dims, code_size) for _ in range(num_layers))
+        if num_proposals:  # start every layer's boxes at the proposals: a random centre offset of 0.1 in
+            # logit space moves a box ~2.5 m at the centre of the range, more than the proposals' error
+            with torch.no_grad():
+                for branch in self.reg_branches:
+                    branch[-1].weight[[0, 1, 4]] = 0.0
+                    branch[-1].bias[[0, 1, 4]] = 0.0
         self._init_transformer()
 
     def _init_transformer(self) -> None:
@@ -347,19 +366,51 @@ class Detr3DHead(nn.Module):
                 f"lidar2img: expected ({B}, {self.num_cams}, 4, 4), got {tuple(lidar2img.shape)}"
             )
 
+    def _check_proposals(self, proposals: Mapping[str, Tensor] | None, batch: int) -> None:
+        if not self.num_proposals:
+            if proposals is not None:
+                raise ValueError("proposals: this head has num_proposals=0; pass None")
+            return
+        if proposals is None:
+            raise ValueError(
+                f"proposals: this head expects {self.num_proposals} proposals per sample, got None"
+            )
+        expected = {"reference_points": (batch, self.num_proposals, 3), "labels": (batch, self.num_proposals)}
+        for key, shape in expected.items():
+            value = proposals.get(key)
+            if value is None or tuple(value.shape) != shape:
+                got = None if value is None else tuple(value.shape)
+                raise ValueError(f"proposals[{key!r}]: expected shape {shape}, got {got}")
+        labels = proposals["labels"]
+        if labels.is_floating_point() or int(labels.min()) < 0 or int(labels.max()) >= self.num_classes:
+            raise ValueError(f"proposals['labels']: expected class indices in [0, {self.num_classes})")
+
     def forward(
-        self, feats: Sequence[Tensor], lidar2img: Tensor, image_size: Sequence[float]
+        self,
+        feats: Sequence[Tensor],
+        lidar2img: Tensor,
+        image_size: Sequence[float],
+        proposals: Mapping[str, Tensor] | None = None,
     ) -> list[dict[str, Tensor]]:
-        """feats L x (B, N, C, H_l, W_l); lidar2img (B, N, 4, 4); image_size (H, W) of the padded image.
+        """feats L x (B, N, C, H_l, W_l); lidar2img (B, N, 4, 4); image_size (H, W) of the padded image;
+        ``proposals`` (only with ``num_proposals > 0``): ``reference_points`` (B, P, 3) in [0, 1] and class
+        ``labels`` (B, P) of P = num_proposals extra queries per sample, appended after the learned ones.
 
         Returns one dict per layer: ``cls_logits`` (B, Q, num_classes), ``box_code`` (B, Q, code_size) with
-        centres in metres, ``reference_points`` (B, Q, 3) in [0, 1], the points the layer sampled at.
+        centres in metres, ``reference_points`` (B, Q, 3) in [0, 1], the points the layer sampled at
+        (Q = num_queries + num_proposals).
         """
         self._check_inputs(feats, lidar2img)
         B = feats[0].shape[0]
+        self._check_proposals(proposals, B)
         query_pos, query = (t.unsqueeze(0).expand(B, -1, -1) for t in self._split_queries())
         # The priors (B, Q, 3) are not detached: layer 0's box loss trains them (as the original).
         reference = self.initial_reference_points().unsqueeze(0).expand(B, -1, -1)
+        if proposals is not None:
+            points = proposals["reference_points"].detach().to(reference.dtype)
+            query_pos = torch.cat((query_pos, self.proposal_position(inverse_sigmoid(points))), dim=1)
+            query = torch.cat((query, self.proposal_content(proposals["labels"].long())), dim=1)
+            reference = torch.cat((reference, points), dim=1)
         # All layers sample the same levels: with the project's samplers they share one feature-gradient
         # buffer per level (detr3d_ops.SharedFeatures) instead of returning six dense gradients to sum.
         known = (detr3d_ops.feature_sampling, detr3d_ops.reference.feature_sampling)

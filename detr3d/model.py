@@ -16,6 +16,7 @@ from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
 from detr3d.dense_head import CentreHeatmapHead
 from detr3d.head import Detr3DHead, Sampler
 from detr3d.neck import FPN
+from detr3d.proposals import dense_proposals
 
 __all__ = ["Detr3D", "build_detr3d"]
 
@@ -32,7 +33,9 @@ class Detr3D(nn.Module):
             than its channels-last one). Only tiny images (64x96) favour NCHW (~10%). Hence the default;
             the flag can be flipped at any time (it converts the conv weights).
         dense_head: optional auxiliary `CentreHeatmapHead` (not in the paper; see detr3d.dense_head). It runs
-            only in training mode; its logits are returned as ``dense_logits`` in the last layer's dict.
+            in training mode (its logits are returned as ``dense_logits`` in the last layer's dict) and, when
+            the head takes proposals (``head.num_proposals > 0``, detr3d.proposals), in every mode: its
+            heatmap peaks become the head's extra queries.
     """
 
     def __init__(
@@ -49,6 +52,10 @@ class Detr3D(nn.Module):
         if neck.out_channels != head.embed_dims:
             raise ValueError(
                 f"neck.out_channels={neck.out_channels} must equal head.embed_dims={head.embed_dims}"
+            )
+        if head.num_proposals and dense_head is None:
+            raise ValueError(
+                f"head.num_proposals={head.num_proposals} needs a dense_head (proposals are its heatmap peaks)"
             )
         self.backbone = backbone
         self.neck = neck
@@ -97,9 +104,21 @@ class Detr3D(nn.Module):
         if image_size is None:
             image_size = tuple(images.shape[-2:])
         feats = self.extract_features(images)
-        outputs = self.head(feats, lidar2img, image_size)
-        if self.dense_head is not None and self.training:
-            outputs[-1]["dense_logits"] = self.dense_head(feats)
+        dense_logits = proposals = None
+        if self.dense_head is not None and (self.training or self.head.num_proposals):
+            dense_logits = self.dense_head(feats)
+        if self.head.num_proposals:
+            proposals = dense_proposals(
+                dense_logits,
+                lidar2img,
+                image_size,
+                self.head.pc_range,
+                self.dense_head.num_classes,
+                self.head.num_proposals,
+            )
+        outputs = self.head(feats, lidar2img, image_size, proposals)
+        if self.training and dense_logits is not None:
+            outputs[-1]["dense_logits"] = dense_logits
         return outputs
 
     @torch.no_grad()
@@ -135,10 +154,15 @@ def build_detr3d(
     channels_last: bool = True,
     dense_head: bool = False,
     dropout: float = 0.1,
+    proposal_queries: int = 0,
 ) -> Detr3D:
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
     ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
-    the auxiliary `CentreHeatmapHead` on the stride-8 level (training only; not in the paper)."""
+    the auxiliary `CentreHeatmapHead` on the stride-8 level (training only; not in the paper);
+    ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.proposals;
+    needs ``dense_head``; not in the paper)."""
+    if proposal_queries and not dense_head:
+        raise ValueError("proposal_queries: needs dense_head=True (the proposals are its heatmap peaks)")
     backbone = ResNet(depth, out_indices=(0, 1, 2, 3), frozen_stages=frozen_stages, norm=norm, style=style)
     neck = FPN(backbone.out_channels, out_channels=embed_dims, start_level=1, num_outs=4)
     head = Detr3DHead(
@@ -151,6 +175,7 @@ def build_detr3d(
         num_points=num_points,
         dropout=dropout,
         sampler=sampler,
+        num_proposals=proposal_queries,
     )
     dense = CentreHeatmapHead(embed_dims, num_classes) if dense_head else None
     return Detr3D(backbone, neck, head, channels_last=channels_last, dense_head=dense)

@@ -1,0 +1,108 @@
+"""Object queries from the centre heatmap: the strongest peaks of `CentreHeatmapHead`, lifted to 3D with
+their predicted depth, become extra queries whose first reference points are those 3D points.
+
+Why: not in the paper (its queries are learned priors only), but measured here on the embedded dataset
+after 20 minutes of CPU training from scratch: the dense head's peaks alone (class-mean size, yaw 0) reach
+mAP 0.188 / car AP@2m 0.39, the decoder's learned queries 0.014 / 0.01. Starting the decoder at those
+points (as 2D-guided query methods such as MV2D and Far3D do) turns it into a refiner of good guesses
+instead of a searcher of the whole BEV range. Opt-in: ``ModelConfig.proposal_queries``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+__all__ = ["heatmap_peaks", "lift_peaks", "dense_proposals"]
+
+
+def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, Tensor]:
+    """The ``k`` highest local maxima (3x3) of the class heatmaps over all cameras of each sample.
+
+    dense_logits (B, N, K + 1, H_f, W_f) (class logits, then log depth). Returns per sample (B, k):
+    ``scores`` (sigmoid), ``labels``, ``cams``, ``rows``, ``cols`` and ``log_depth`` at the peak. When a
+    sample has fewer than ``k`` local maxima the rest are its next-best pixels (shapes stay fixed).
+    """
+    if dense_logits.dim() != 5 or dense_logits.shape[2] != num_classes + 1:
+        raise ValueError(
+            f"dense_logits: expected (B, N, {num_classes + 1}, H, W), got {tuple(dense_logits.shape)}"
+        )
+    B, N, _, H, W = dense_logits.shape
+    if not 1 <= k <= N * num_classes * H * W:
+        raise ValueError(f"k: expected 1 .. {N * num_classes * H * W} (cameras x classes x pixels), got {k}")
+    logits = dense_logits.detach().float().contiguous()  # sigmoid rounds alike in every layout
+    heat = logits[:, :, :num_classes].sigmoid().flatten(0, 1)  # (B N, K, H, W)
+    is_peak = heat == F.max_pool2d(heat, 3, stride=1, padding=1)
+    # Non-peaks rank after every peak (scores are in (0, 1)), so they only fill in when peaks run out.
+    rank = torch.where(is_peak, heat + 1.0, heat).reshape(B, -1)
+    index = rank.topk(k, dim=1).indices  # (B, k) over (N, K, H, W)
+    cams = index // (num_classes * H * W)
+    labels = index // (H * W) % num_classes
+    rows = index // W % H
+    cols = index % W
+    batch = torch.arange(B, device=index.device)[:, None]
+    return {
+        "scores": heat.reshape(B, -1).gather(1, index),
+        "labels": labels,
+        "cams": cams,
+        "rows": rows,
+        "cols": cols,
+        "log_depth": logits[batch, cams, num_classes, rows, cols],
+    }
+
+
+def lift_peaks(
+    peaks: dict[str, Tensor],
+    lidar2img: Tensor,
+    image_size: Sequence[float],
+    feature_size: Sequence[int],
+    pc_range: Sequence[float],
+    eps: float = 1e-3,
+) -> Tensor:
+    """Peaks (from `heatmap_peaks`) -> 3D points (B, k, 3) normalised by ``pc_range`` into [eps, 1 - eps].
+
+    A peak at feature pixel (row, col) stands for the image point at that pixel's centre,
+    ((col + 0.5) W / W_f, (row + 0.5) H / H_f) in the ``image_size`` (H, W) frame ``lidar2img`` (B, N, 4, 4)
+    projects into (the convention of the heatmap targets and the sampling op); it is lifted to the depth
+    exp(log_depth) along that camera's ray by inverting ``lidar2img``. Points outside ``pc_range`` are
+    clamped to its border.
+    """
+    B, N = lidar2img.shape[:2]
+    H, W = float(image_size[0]), float(image_size[1])
+    Hf, Wf = int(feature_size[0]), int(feature_size[1])
+    depth = peaks["log_depth"].double().exp()
+    u = (peaks["cols"].double() + 0.5) * (W / Wf)
+    v = (peaks["rows"].double() + 0.5) * (H / Hf)
+    image_points = torch.stack((u * depth, v * depth, depth, torch.ones_like(depth)), dim=-1)  # (B, k, 4)
+    img2lidar = torch.linalg.inv(lidar2img.detach().double())  # (B, N, 4, 4)
+    batch = torch.arange(B, device=lidar2img.device)[:, None]
+    lidar = torch.einsum("bkij,bkj->bki", img2lidar[batch, peaks["cams"]], image_points)
+    xyz = lidar[..., :3] / lidar[..., 3:4]
+    lo = xyz.new_tensor(pc_range[:3])
+    hi = xyz.new_tensor(pc_range[3:])
+    return ((xyz - lo) / (hi - lo)).clamp(eps, 1.0 - eps).to(lidar2img.dtype)
+
+
+@torch.no_grad()
+def dense_proposals(
+    dense_logits: Tensor,
+    lidar2img: Tensor,
+    image_size: Sequence[float],
+    pc_range: Sequence[float],
+    num_classes: int,
+    k: int,
+) -> dict[str, Tensor]:
+    """``k`` proposals per sample from the dense head's output: ``reference_points`` (B, k, 3) in [0, 1]
+    (pc_range-normalised, detached), ``labels`` (B, k) and ``scores`` (B, k) of the peaks."""
+    if tuple(lidar2img.shape[:2]) != tuple(dense_logits.shape[:2]):
+        raise ValueError(
+            f"lidar2img: expected (B, N) = {tuple(dense_logits.shape[:2])} as dense_logits, "
+            f"got {tuple(lidar2img.shape)}"
+        )
+    with torch.autocast(dense_logits.device.type, enabled=False):  # geometry in full precision
+        peaks = heatmap_peaks(dense_logits, num_classes, k)
+        points = lift_peaks(peaks, lidar2img, image_size, dense_logits.shape[-2:], pc_range)
+    return {"reference_points": points, "labels": peaks["labels"], "scores": peaks["scores"]}

@@ -40,7 +40,11 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--image-scale", type=float, help="default: the demo's for this CPU and precision")
     p.add_argument("--precision", choices=PRECISIONS, help="default: the demo's choice for this CPU")
-    p.add_argument("--no-dense-head", action="store_true", help="without the auxiliary centre-heatmap loss")
+    p.add_argument(
+        "--no-dense-head",
+        action="store_true",
+        help="without the auxiliary centre-heatmap loss and its proposals",
+    )
     p.add_argument("--out", default="runs/bench_train_synthetic")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -51,7 +55,8 @@ def main() -> None:
         args.image_scale = demo_image_scale(precision)
     train_set = SyntheticNuScenes("train", image_scale=args.image_scale)
     val_set = SyntheticNuScenes("val", num_samples=args.val_samples, image_scale=args.image_scale)
-    model_cfg = ModelConfig.cpu_demo(dense_head=not args.no_dense_head)
+    plain = {"dense_head": False, "proposal_queries": 0}  # neither the auxiliary loss nor its proposals
+    model_cfg = ModelConfig.cpu_demo(**(plain if args.no_dense_head else {}))
     torch.manual_seed(0)
     model = build_model(model_cfg)
     budget = args.minutes * 60.0

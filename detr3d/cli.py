@@ -175,6 +175,11 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--queries", type=int, help=f"object queries (default {demo.num_queries})")
     g.add_argument("--layers", type=int, help=f"decoder layers (default {demo.num_layers})")
     g.add_argument("--embed-dims", type=int, help=f"feature/query width (default {demo.embed_dims})")
+    g.add_argument(
+        "--proposal-queries",
+        type=int,
+        help=f"extra queries from the dense head's peaks (default {demo.proposal_queries}; 0: the paper's)",
+    )
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
@@ -297,6 +302,7 @@ def _model_flags(args: argparse.Namespace) -> dict[str, Any]:
             ("num_queries", args.queries),
             ("num_layers", args.layers),
             ("embed_dims", args.embed_dims),
+            ("proposal_queries", args.proposal_queries),
         )
         if value is not None
     }
@@ -461,8 +467,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     per_step = seconds_per_step(model, train_set, cfg.batch_size, precision=cfg.precision)
     steps = max(1, int(budget / per_step))
     cfg = dataclasses.replace(cfg, total_steps=steps)
+    proposals = f" + {model_cfg.proposal_queries} proposal" if model_cfg.proposal_queries else ""
     print(
-        f"demo: {model_cfg.depth}-layer ResNet, {model_cfg.num_queries} queries, {model_cfg.num_layers} layers, "
+        f"demo: {model_cfg.depth}-layer ResNet, {model_cfg.num_queries}{proposals} queries, "
+        f"{model_cfg.num_layers} layers, "
         f"images {train_set.image_size}, {cfg.precision}, {torch.get_num_threads()} threads; "
         f"~{per_step:.2f} s/step -> schedule of ~{steps} steps for {args.minutes:g} min (refitted as it runs)"
     )

@@ -6,8 +6,9 @@ already taught monocular 3D detection on nuScenes, so the features at a query's 
 already say "a car, about this far". Trained from random weights, DETR3D's only signal to the backbone is
 the set loss through a few hundred sampled points per image, and it barely moves it in the minutes a CPU
 demo has. This head gives every feature pixel that signal (what FCOS3D pre-training gives), on the finest
-FPN level only. It is off in the paper configurations (``dense_weight=0``) and used for inference by
-nothing: `Detr3D` runs it only in training mode.
+FPN level only. It is off in the paper configurations (``dense_weight=0``). At inference it is used only
+when the model takes proposal queries (detr3d.proposals: its peaks seed extra decoder queries); otherwise
+`Detr3D` runs it only in training mode.
 """
 
 from __future__ import annotations

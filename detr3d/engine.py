@@ -185,8 +185,10 @@ class ModelConfig:
         BatchNorm in train mode), 150 queries, 3 decoder layers, 128 dims, query priors spread over the BEV
         range (``reference_init="uniform"``), and the auxiliary centre-heatmap loss (``dense_head``: it
         stands in for the FCOS3D-pretrained backbone the paper starts from; 8 minutes of training reach
-        mAP 0.012 / NDS 0.105 with it against 0.0008 / 0.043 without). Same detector as the paper's, only
-        smaller; chosen by short measured runs."""
+        mAP 0.012 / NDS 0.105 with it against 0.0008 / 0.043 without), and 100 more queries per sample
+        from its heatmap peaks (``proposal_queries``, detr3d.proposals: 8 minutes reach mAP 0.12 / NDS 0.17
+        with them against 0.019 / 0.100 without). The paper's decoder, only smaller, plus those two
+        additions; chosen by short measured runs (bfloat16, 320x192 images, 60 val samples)."""
         values: dict[str, Any] = dict(
             depth=18,
             num_queries=150,
@@ -197,6 +199,7 @@ class ModelConfig:
             norm_eval=False,
             reference_init="uniform",
             dense_head=True,
+            proposal_queries=100,
         )
         values.update(overrides)
         return cls(**values)

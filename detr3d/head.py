@@ -12,6 +12,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 import detr3d_ops
@@ -381,6 +382,12 @@ class Detr3DHead(nn.Module):
             if value is None or tuple(value.shape) != shape:
                 got = None if value is None else tuple(value.shape)
                 raise ValueError(f"proposals[{key!r}]: expected shape {shape}, got {got}")
+        prior = proposals.get("class_prior")
+        if prior is not None and tuple(prior.shape) != (batch, self.num_proposals, self.num_classes):
+            raise ValueError(
+                f"proposals['class_prior']: expected shape {(batch, self.num_proposals, self.num_classes)}, "
+                f"got {tuple(prior.shape)}"
+            )
         labels = proposals["labels"]
         if labels.is_floating_point() or int(labels.min()) < 0 or int(labels.max()) >= self.num_classes:
             raise ValueError(f"proposals['labels']: expected class indices in [0, {self.num_classes})")
@@ -394,7 +401,9 @@ class Detr3DHead(nn.Module):
     ) -> list[dict[str, Tensor]]:
         """feats L x (B, N, C, H_l, W_l); lidar2img (B, N, 4, 4); image_size (H, W) of the padded image;
         ``proposals`` (only with ``num_proposals > 0``): ``reference_points`` (B, P, 3) in [0, 1] and class
-        ``labels`` (B, P) of P = num_proposals extra queries per sample, appended after the learned ones.
+        ``labels`` (B, P) of P = num_proposals extra queries per sample, appended after the learned ones,
+        and optionally ``class_prior`` (B, P, num_classes), detached logits added to every layer's class
+        logits of those queries (the dense head's score of the peak: the decoder learns a correction).
 
         Returns one dict per layer: ``cls_logits`` (B, Q, num_classes), ``box_code`` (B, Q, code_size) with
         centres in metres, ``reference_points`` (B, Q, 3) in [0, 1], the points the layer sampled at
@@ -411,6 +420,11 @@ class Detr3DHead(nn.Module):
             query_pos = torch.cat((query_pos, self.proposal_position(inverse_sigmoid(points))), dim=1)
             query = torch.cat((query, self.proposal_content(proposals["labels"].long())), dim=1)
             reference = torch.cat((reference, points), dim=1)
+            class_prior = proposals.get("class_prior")
+            if class_prior is not None:  # zero for the learned queries
+                class_prior = F.pad(class_prior.detach(), (0, 0, self.num_queries, 0))
+        else:
+            class_prior = None
         # All layers sample the same levels: with the project's samplers they share one feature-gradient
         # buffer per level (detr3d_ops.SharedFeatures) instead of returning six dense gradients to sum.
         known = (detr3d_ops.feature_sampling, detr3d_ops.reference.feature_sampling)
@@ -422,8 +436,9 @@ class Detr3DHead(nn.Module):
         ):
             query = layer(query, query_pos, feats, reference, lidar2img, image_size)
             box_code, centre = self._box_code(reg_branch(query), reference)
-            outputs.append(
-                {"cls_logits": cls_branch(query), "box_code": box_code, "reference_points": reference}
-            )
+            cls_logits = cls_branch(query)
+            if class_prior is not None:
+                cls_logits = cls_logits + class_prior.to(cls_logits.dtype)
+            outputs.append({"cls_logits": cls_logits, "box_code": box_code, "reference_points": reference})
             reference = centre.detach()
         return outputs

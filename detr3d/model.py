@@ -158,7 +158,7 @@ def build_detr3d(
 ) -> Detr3D:
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
     ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
-    the auxiliary `CentreHeatmapHead` on the stride-8 level (training only; not in the paper);
+    the auxiliary `CentreHeatmapHead` on the stride-8 level (its loss in training; not in the paper);
     ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.proposals;
     needs ``dense_head``; not in the paper)."""
     if proposal_queries and not dense_head:

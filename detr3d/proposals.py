@@ -5,7 +5,11 @@ Why: not in the paper (its queries are learned priors only), but measured here o
 after 20 minutes of CPU training from scratch: the dense head's peaks alone (class-mean size, yaw 0) reach
 mAP 0.188 / car AP@2m 0.39, the decoder's learned queries 0.014 / 0.01. Starting the decoder at those
 points (as 2D-guided query methods such as MV2D and Far3D do) turns it into a refiner of good guesses
-instead of a searcher of the whole BEV range. Opt-in: ``ModelConfig.proposal_queries``.
+instead of a searcher of the whole BEV range. Each proposal also carries the dense head's logit of its class at
+its peak, which the head adds (detached) to that query's logit of that class: the decoder learns a correction of
+a score that is already useful, the way TransFusion's heatmap-initialised queries keep their heatmap score.
+On in the CPU configuration (``ModelConfig.cpu_demo``: 100 per sample), off in the paper's
+(``ModelConfig.proposal_queries = 0``).
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
         "rows": rows,
         "cols": cols,
         "log_depth": logits[batch, cams, num_classes, rows, cols],
+        "class_logits": logits[batch, cams, :num_classes, rows, cols],
     }
 
 
@@ -96,7 +101,8 @@ def dense_proposals(
     k: int,
 ) -> dict[str, Tensor]:
     """``k`` proposals per sample from the dense head's output: ``reference_points`` (B, k, 3) in [0, 1]
-    (pc_range-normalised, detached), ``labels`` (B, k) and ``scores`` (B, k) of the peaks."""
+    (pc_range-normalised, detached), ``labels`` (B, k) and ``scores`` (B, k) of the peaks, and
+    ``class_prior`` (B, k, num_classes): the peak's logit at its label, zero for the other classes."""
     if tuple(lidar2img.shape[:2]) != tuple(dense_logits.shape[:2]):
         raise ValueError(
             f"lidar2img: expected (B, N) = {tuple(dense_logits.shape[:2])} as dense_logits, "
@@ -105,4 +111,9 @@ def dense_proposals(
     with torch.autocast(dense_logits.device.type, enabled=False):  # geometry in full precision
         peaks = heatmap_peaks(dense_logits, num_classes, k)
         points = lift_peaks(peaks, lidar2img, image_size, dense_logits.shape[-2:], pc_range)
-    return {"reference_points": points, "labels": peaks["labels"], "scores": peaks["scores"]}
+    # The prior is the peak's own class logit only: with every class's logit of the pixel, a car peak and
+    # a truck peak on the same object would both enter decoding as equally scored cars (duplicates).
+    labels = peaks["labels"]
+    own = peaks["class_logits"].gather(2, labels[..., None])
+    prior = torch.zeros_like(peaks["class_logits"]).scatter_(2, labels[..., None], own)
+    return {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}

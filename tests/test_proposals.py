@@ -170,6 +170,48 @@ def test_head_appends_the_proposals_after_the_learned_queries():
         Detr3DHead(num_proposals=-1)
 
 
+def test_the_class_prior_is_added_to_the_proposal_queries_only():
+    torch.manual_seed(0)
+    head = Detr3DHead(num_queries=5, embed_dims=16, num_layers=2, num_cams=2, num_proposals=3).eval()
+    feats = [torch.randn(1, 2, 16, 8 >> i, 12 >> i) for i in range(4)]
+    lidar2img = torch.eye(4).expand(1, 2, 4, 4).clone()
+    proposals = {"reference_points": torch.rand(1, 3, 3), "labels": torch.tensor([[0, 9, 4]])}
+    prior = torch.randn(1, 3, 10, requires_grad=True)
+    plain = head(feats, lidar2img, (64, 96), proposals)
+    with_prior = head(feats, lidar2img, (64, 96), {**proposals, "class_prior": prior})
+    for a, b in zip(plain, with_prior, strict=True):
+        assert torch.equal(a["cls_logits"][:, :5], b["cls_logits"][:, :5])
+        torch.testing.assert_close(b["cls_logits"][:, 5:] - a["cls_logits"][:, 5:], prior.detach())
+        assert torch.equal(a["box_code"], b["box_code"])
+    with_prior[-1]["cls_logits"].sum().backward()
+    assert prior.grad is None
+    with pytest.raises(ValueError, match=r"class_prior'\]: expected shape \(1, 3, 10\)"):
+        head(feats, lidar2img, (64, 96), {**proposals, "class_prior": prior[..., :9]})
+
+
+def test_peaks_carry_every_class_logit_of_their_pixel():
+    logits = torch.randn(2, 3, 11, 6, 7)
+    peaks = heatmap_peaks(logits, 10, 4)
+    for b in range(2):
+        for j in range(4):
+            cam, row, col = (int(peaks[key][b, j]) for key in ("cams", "rows", "cols"))
+            assert torch.equal(peaks["class_logits"][b, j], logits[b, cam, :10, row, col])
+            assert peaks["scores"][b, j] == torch.sigmoid(logits[b, cam, peaks["labels"][b, j], row, col])
+
+
+def test_the_proposals_class_prior_is_the_peaks_own_class_only():
+    """Two classes peaking on one pixel must not both enter decoding as the stronger class (duplicates)."""
+    logits = torch.full((1, 2, 11, 5, 6), -8.0)
+    logits[0, 1, 0, 2, 3] = 3.0  # car
+    logits[0, 1, 1, 2, 3] = 1.0  # truck, same pixel
+    lidar2img = torch.eye(4).expand(1, 2, 4, 4).clone()
+    out = dense_proposals(logits, lidar2img, (40, 48), PC_RANGE, 10, 2)
+    assert out["labels"].tolist() == [[0, 1]]
+    expected = torch.zeros(1, 2, 10)
+    expected[0, 0, 0], expected[0, 1, 1] = 3.0, 1.0
+    assert torch.equal(out["class_prior"], expected)
+
+
 def test_model_with_proposal_queries_uses_the_dense_head_in_every_mode():
     cfg = ModelConfig.cpu_demo(num_queries=10, num_layers=2, embed_dims=32, proposal_queries=6)
     model = build_model(cfg)

@@ -151,6 +151,10 @@ def test_head_appends_the_proposals_after_the_learned_queries():
     assert out[0]["cls_logits"].shape == (1, 8, 10) and out[1]["box_code"].shape == (1, 8, 10)
     assert torch.equal(out[0]["reference_points"][:, 5:], points.detach())
     assert torch.equal(out[0]["reference_points"][0, :5], head.initial_reference_points().detach())
+    lo, hi = torch.tensor(PC_RANGE[:3]), torch.tensor(PC_RANGE[3:])
+    for layer in out:  # the centre offsets start at zero: every layer's first boxes sit on the proposals
+        centres = layer["box_code"][0, 5:][:, [0, 1, 4]]
+        torch.testing.assert_close(centres, (points[0] * (hi - lo) + lo).detach(), rtol=0, atol=1e-3)
     out[-1]["box_code"].sum().backward()
     assert points.grad is None  # detached: the set loss does not reach through the peaks
     for bad, message in (

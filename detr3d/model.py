@@ -108,6 +108,14 @@ class Detr3D(nn.Module):
         if self.dense_head is not None and (self.training or self.head.num_proposals):
             dense_logits = self.dense_head(feats)
         if self.head.num_proposals:
+            N, _, Hf, Wf = dense_logits.shape[1:]
+            candidates = N * self.dense_head.num_classes * Hf * Wf
+            if self.head.num_proposals > candidates:
+                raise ValueError(
+                    f"proposal_queries={self.head.num_proposals}: images of {tuple(images.shape[-2:])} give the "
+                    f"dense head only {candidates} candidates ({N} cameras x {self.dense_head.num_classes} "
+                    f"classes x {Hf}x{Wf} pixels); use larger images or fewer proposal queries"
+                )
             proposals = dense_proposals(
                 dense_logits,
                 lidar2img,

@@ -236,6 +236,16 @@ def test_model_with_proposal_queries_uses_the_dense_head_in_every_mode():
     assert torch.equal(out[0]["reference_points"][:, 10:], expected["reference_points"])
 
 
+def test_too_many_proposals_for_tiny_images_is_a_clear_error():
+    model = build_model(
+        ModelConfig.cpu_demo(num_queries=4, num_layers=1, embed_dims=32, proposal_queries=500)
+    )
+    images = torch.zeros(1, 6, 3, 16, 32)  # stride-8 map of 2x4 pixels: 6 x 10 x 8 = 480 candidates
+    lidar2img = torch.eye(4).expand(1, 6, 4, 4).clone()
+    with pytest.raises(ValueError, match=r"proposal_queries=500: .* only 480 candidates"):
+        model(images, lidar2img)
+
+
 @pytest.mark.parametrize(
     "overrides,message",
     [

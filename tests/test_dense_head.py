@@ -7,26 +7,11 @@ import math
 
 import pytest
 import torch
+from pinhole_camera import FEATURE, FOCAL, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 from training_checks import read_log  # tests/ is on sys.path
 
 from detr3d.dense_head import CentreHeatmapHead, centre_heatmap_loss, centre_heatmap_targets
 from detr3d.engine import ModelConfig, TrainConfig, build_model, train
-
-IMAGE = (64, 128)  # H, W of the image the matrix projects into
-FEATURE = (8, 16)  # the heatmap: 8 x 8 image pixels per feature pixel
-FOCAL = 100.0
-
-
-def _lidar2img() -> torch.Tensor:
-    """A camera at the lidar origin looking along +x: camera x = -lidar y, camera y = -lidar z, depth = x."""
-    to_cam = torch.tensor(
-        [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-        dtype=torch.float64,
-    )
-    K = torch.eye(4, dtype=torch.float64)
-    K[0, 0] = K[1, 1] = FOCAL
-    K[0, 2], K[1, 2] = IMAGE[1] / 2, IMAGE[0] / 2
-    return (K @ to_cam)[None, None]  # (B=1, N=1, 4, 4)
 
 
 def _box(x: float, y: float, z: float, size: float = 2.0) -> list[float]:
@@ -37,7 +22,7 @@ def _targets(boxes: list[list[float]], labels: list[int]):
     return centre_heatmap_targets(
         [torch.tensor(boxes, dtype=torch.float64).reshape(-1, 9)],
         [torch.tensor(labels, dtype=torch.long)],
-        _lidar2img(),
+        pinhole_lidar2img(),
         IMAGE,
         FEATURE,
     )

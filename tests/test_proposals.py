@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from pinhole_camera import FEATURE, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 
 from detr3d.boxes import PC_RANGE
 from detr3d.data.synthetic import SyntheticNuScenes
@@ -15,22 +16,6 @@ from detr3d.dense_head import centre_heatmap_targets
 from detr3d.engine import ModelConfig, build_model
 from detr3d.head import Detr3DHead
 from detr3d.proposals import dense_proposals, heatmap_peaks, lift_peaks
-
-IMAGE = (64, 128)  # H, W of the image the matrix projects into
-FEATURE = (8, 16)  # 8 x 8 image pixels per feature pixel
-FOCAL = 100.0
-
-
-def _lidar2img() -> torch.Tensor:
-    """A camera at the lidar origin looking along +x: camera x = -lidar y, camera y = -lidar z, depth = x."""
-    to_cam = torch.tensor(
-        [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
-        dtype=torch.float64,
-    )
-    K = torch.eye(4, dtype=torch.float64)
-    K[0, 0] = K[1, 1] = FOCAL
-    K[0, 2], K[1, 2] = IMAGE[1] / 2, IMAGE[0] / 2
-    return (K @ to_cam)[None, None]  # (B=1, N=1, 4, 4)
 
 
 def _logits(batch: int, cams: int, classes: int, size=FEATURE) -> torch.Tensor:
@@ -92,13 +77,13 @@ def test_a_peak_lifts_to_its_pixel_centre_at_its_depth():
         "cols": torch.tensor([[9]]),
         "log_depth": torch.tensor([[math.log(20.0)]]),
     }
-    points = lift_peaks(peaks, _lidar2img(), IMAGE, FEATURE, PC_RANGE)
+    points = lift_peaks(peaks, pinhole_lidar2img(), IMAGE, FEATURE, PC_RANGE)
     lo, hi = torch.tensor(PC_RANGE[:3], dtype=torch.float64), torch.tensor(PC_RANGE[3:], dtype=torch.float64)
     metres = points[0, 0] * (hi - lo) + lo
     torch.testing.assert_close(metres, torch.tensor([20.0, -2.4, 0.8], dtype=torch.float64))
     # 200 m away lies outside pc_range: clamped to its border.
     peaks["log_depth"] = torch.tensor([[math.log(200.0)]])
-    far = lift_peaks(peaks, _lidar2img(), IMAGE, FEATURE, PC_RANGE, eps=1e-3)
+    far = lift_peaks(peaks, pinhole_lidar2img(), IMAGE, FEATURE, PC_RANGE, eps=1e-3)
     assert far[0, 0, 0] == pytest.approx(1 - 1e-3)
 
 

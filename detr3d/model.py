@@ -16,7 +16,7 @@ from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
 from detr3d.dense_head import CentreHeatmapHead
 from detr3d.head import Detr3DHead, Sampler
 from detr3d.neck import FPN
-from detr3d.proposals import dense_proposals
+from detr3d.proposals import dense_proposals, peak_candidates
 
 __all__ = ["Detr3D", "build_detr3d"]
 
@@ -109,7 +109,7 @@ class Detr3D(nn.Module):
             dense_logits = self.dense_head(feats)
         if self.head.num_proposals:
             N, _, Hf, Wf = dense_logits.shape[1:]
-            candidates = N * self.dense_head.num_classes * Hf * Wf
+            candidates = peak_candidates(dense_logits, self.dense_head.num_classes)
             if self.head.num_proposals > candidates:
                 raise ValueError(
                     f"proposal_queries={self.head.num_proposals}: images of {tuple(images.shape[-2:])} give the "

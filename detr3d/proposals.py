@@ -20,7 +20,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["heatmap_peaks", "lift_peaks", "dense_proposals"]
+__all__ = ["peak_candidates", "heatmap_peaks", "lift_peaks", "dense_proposals"]
+
+
+def peak_candidates(dense_logits: Tensor, num_classes: int) -> int:
+    """How many peaks a dense output can give per sample at most: cameras x classes x pixels."""
+    N, H, W = dense_logits.shape[1], dense_logits.shape[-2], dense_logits.shape[-1]
+    return N * num_classes * H * W
 
 
 def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, Tensor]:
@@ -35,8 +41,10 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
             f"dense_logits: expected (B, N, {num_classes + 1}, H, W), got {tuple(dense_logits.shape)}"
         )
     B, N, _, H, W = dense_logits.shape
-    if not 1 <= k <= N * num_classes * H * W:
-        raise ValueError(f"k: expected 1 .. {N * num_classes * H * W} (cameras x classes x pixels), got {k}")
+    if not 1 <= k <= peak_candidates(dense_logits, num_classes):
+        raise ValueError(
+            f"k: expected 1 .. {peak_candidates(dense_logits, num_classes)} (cameras x classes x pixels), got {k}"
+        )
     logits = dense_logits.detach().float().contiguous()  # sigmoid rounds alike in every layout
     heat = logits[:, :, :num_classes].sigmoid().flatten(0, 1)  # (B N, K, H, W)
     is_peak = heat == F.max_pool2d(heat, 3, stride=1, padding=1)

@@ -162,6 +162,8 @@ class ModelConfig:
     dropout: float = 0.1  # of the decoder layers (attention, cross-attention output, FFN)
     # extra queries from the dense head's heatmap peaks (detr3d.proposals; not in the paper)
     proposal_queries: int = 0
+    # yaw and velocity regressed relative to the viewing ray (Detr3DHead; not in the paper)
+    ray_relative_heading: bool = False
 
     def __post_init__(self) -> None:
         if (

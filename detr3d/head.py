@@ -227,6 +227,20 @@ def _reg_branch(embed_dims: int, code_size: int) -> nn.Sequential:
     )
 
 
+def _rotate_heading(rest: Tensor, azimuth: Tensor) -> Tensor:
+    """Box-code entries 5: (log h, sin, cos[, vx, vy, ...]) regressed relative to the ray at ``azimuth``
+    (B, Q) -> the same entries in the lidar frame: yaw + azimuth, velocity rotated by azimuth."""
+    c, s = azimuth.cos().to(rest.dtype), azimuth.sin().to(rest.dtype)
+    sin_a, cos_a = rest[..., 1], rest[..., 2]
+    parts = [rest[..., 0:1], (sin_a * c + cos_a * s)[..., None], (cos_a * c - sin_a * s)[..., None]]
+    if rest.shape[-1] >= 5:
+        vx, vy = rest[..., 3], rest[..., 4]
+        parts += [(vx * c - vy * s)[..., None], (vx * s + vy * c)[..., None], rest[..., 5:]]
+    else:
+        parts.append(rest[..., 3:])
+    return torch.cat(parts, -1)
+
+
 class Detr3DHead(nn.Module):
     """Object queries -> per-layer class logits and box codes, with iterative reference-point refinement.
 
@@ -236,6 +250,11 @@ class Detr3DHead(nn.Module):
     output as the box (the original calls the branch twice on the same input; the decoder's call is
     detached, so one call gives identical values and gradients). Box code layout: (cx, cy, log w, log l,
     cz, log h, sin, cos, vx, vy), entries other than the centre as regressed.
+
+    ``ray_relative_heading`` (not in the paper): the branch regresses yaw and velocity relative to the
+    azimuth of the box centre seen from the lidar origin, the angle the image shows (a car seen from its
+    side has a lidar-frame yaw that depends on where it is), and the code rotates them into the lidar
+    frame; the loss, the matching and the decoding see the same lidar-frame code either way.
     """
 
     def __init__(
@@ -254,6 +273,7 @@ class Detr3DHead(nn.Module):
         feedforward_dims: int = 512,
         dropout: float = 0.1,
         num_proposals: int = 0,
+        ray_relative_heading: bool = False,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -277,6 +297,11 @@ class Detr3DHead(nn.Module):
         self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 3)
         self.num_proposals = num_proposals
+        if ray_relative_heading and code_size < 8:
+            raise ValueError(
+                f"ray_relative_heading: needs code_size >= 8 (sin, cos of yaw), got {code_size!r}"
+            )
+        self.ray_relative_heading = ray_relative_heading
         if num_proposals:  # queries given per sample (detr3d.proposals): content from the class, position
             # from the point, encoded as the cross-attention encodes reference points
             self.proposal_content = nn.Embedding(num_classes, embed_dims)
@@ -344,7 +369,10 @@ class Detr3DHead(nn.Module):
         centre = (offsets + inverse_sigmoid(reference_points)).sigmoid()
         lo = centre.new_tensor(self.pc_range[:3])
         metric = centre * (centre.new_tensor(self.pc_range[3:]) - lo) + lo
-        code = torch.cat((metric[..., 0:2], reg[..., 2:4], metric[..., 2:3], reg[..., 5:]), -1)
+        rest = reg[..., 5:]
+        if self.ray_relative_heading:
+            rest = _rotate_heading(rest, torch.atan2(metric[..., 1], metric[..., 0]).detach())
+        code = torch.cat((metric[..., 0:2], reg[..., 2:4], metric[..., 2:3], rest), -1)
         return code, centre
 
     def _check_inputs(self, feats: Sequence[Tensor], lidar2img: Tensor) -> None:

@@ -163,12 +163,14 @@ def build_detr3d(
     dense_head: bool = False,
     dropout: float = 0.1,
     proposal_queries: int = 0,
+    ray_relative_heading: bool = False,
 ) -> Detr3D:
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
     ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
     the auxiliary `CentreHeatmapHead` on the stride-8 level (its loss in training; not in the paper);
     ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.proposals;
-    needs ``dense_head``; not in the paper)."""
+    needs ``dense_head``; not in the paper); ``ray_relative_heading`` regresses yaw and velocity relative to
+    the viewing ray (`Detr3DHead`; not in the paper)."""
     if proposal_queries and not dense_head:
         raise ValueError("proposal_queries: needs dense_head=True (the proposals are its heatmap peaks)")
     backbone = ResNet(depth, out_indices=(0, 1, 2, 3), frozen_stages=frozen_stages, norm=norm, style=style)
@@ -184,6 +186,7 @@ def build_detr3d(
         dropout=dropout,
         sampler=sampler,
         num_proposals=proposal_queries,
+        ray_relative_heading=ray_relative_heading,
     )
     dense = CentreHeatmapHead(embed_dims, num_classes) if dense_head else None
     return Detr3D(backbone, neck, head, channels_last=channels_last, dense_head=dense)

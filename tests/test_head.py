@@ -197,6 +197,36 @@ def test_refinement_rule_and_box_code():
             assert not nxt.requires_grad
 
 
+def test_ray_relative_heading_turns_the_regressed_angle_by_the_centre_azimuth():
+    gen = torch.Generator().manual_seed(8)
+    plain = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2).eval()
+    _perturb(plain, gen)
+    relative = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2, ray_relative_heading=True).eval()
+    relative.load_state_dict(plain.state_dict())
+    feats, lidar2img = _feats(gen, 16), _rig()
+    for a, b in zip(plain(feats, lidar2img, IMAGE_SIZE), relative(feats, lidar2img, IMAGE_SIZE), strict=True):
+        code, turned = a["box_code"].double(), b["box_code"].double()
+        # The centre, the sizes and the references do not change; yaw and velocity turn by the azimuth.
+        assert torch.equal(a["reference_points"], b["reference_points"])
+        assert torch.allclose(code[..., :6], turned[..., :6])
+        azimuth = torch.atan2(code[..., 1], code[..., 0])
+        yaw = torch.atan2(code[..., 6], code[..., 7]) + azimuth
+        assert torch.allclose(turned[..., 6], code[..., 6:8].norm(dim=-1) * yaw.sin(), atol=1e-5)
+        assert torch.allclose(turned[..., 7], code[..., 6:8].norm(dim=-1) * yaw.cos(), atol=1e-5)
+        heading = torch.atan2(code[..., 9], code[..., 8]) + azimuth
+        speed = code[..., 8:10].norm(dim=-1)
+        assert torch.allclose(turned[..., 8], speed * heading.cos(), atol=1e-5)
+        assert torch.allclose(turned[..., 9], speed * heading.sin(), atol=1e-5)
+    # A box due left of the ego (azimuth 90 deg) regressed as "seen head-on" (angle 0) faces +y.
+    rest = torch.tensor([[[0.0, 0.0, 1.0, 2.0, 0.0]]])
+    code, _ = relative._box_code(
+        torch.cat((torch.zeros(1, 1, 5), rest), -1), torch.tensor([[[0.5, 0.9, 0.5]]])
+    )
+    assert torch.allclose(code[0, 0, 6:], torch.tensor([1.0, 0.0, 0.0, 2.0]), atol=1e-6)
+    with pytest.raises(ValueError, match="ray_relative_heading: needs code_size >= 8"):
+        Detr3DHead(code_size=7, ray_relative_heading=True)
+
+
 def test_reference_points_are_detached_between_layers():
     gen = torch.Generator().manual_seed(5)
     head = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2)

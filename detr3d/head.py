@@ -231,14 +231,15 @@ def _rotate_heading(rest: Tensor, azimuth: Tensor) -> Tensor:
     """Box-code entries 5: (log h, sin, cos[, vx, vy, ...]) regressed relative to the ray at ``azimuth``
     (B, Q) -> the same entries in the lidar frame: yaw + azimuth, velocity rotated by azimuth."""
     c, s = azimuth.cos().to(rest.dtype), azimuth.sin().to(rest.dtype)
-    sin_a, cos_a = rest[..., 1], rest[..., 2]
-    parts = [rest[..., 0:1], (sin_a * c + cos_a * s)[..., None], (cos_a * c - sin_a * s)[..., None]]
+
+    def turn(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        return x * c - y * s, x * s + y * c
+
+    out = rest.clone()
+    out[..., 2], out[..., 1] = turn(rest[..., 2], rest[..., 1])  # (cos, sin) of the yaw
     if rest.shape[-1] >= 5:
-        vx, vy = rest[..., 3], rest[..., 4]
-        parts += [(vx * c - vy * s)[..., None], (vx * s + vy * c)[..., None], rest[..., 5:]]
-    else:
-        parts.append(rest[..., 3:])
-    return torch.cat(parts, -1)
+        out[..., 3], out[..., 4] = turn(rest[..., 3], rest[..., 4])  # (vx, vy)
+    return out
 
 
 class Detr3DHead(nn.Module):

@@ -41,10 +41,9 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
             f"dense_logits: expected (B, N, {num_classes + 1}, H, W), got {tuple(dense_logits.shape)}"
         )
     B, N, _, H, W = dense_logits.shape
-    if not 1 <= k <= peak_candidates(dense_logits, num_classes):
-        raise ValueError(
-            f"k: expected 1 .. {peak_candidates(dense_logits, num_classes)} (cameras x classes x pixels), got {k}"
-        )
+    candidates = peak_candidates(dense_logits, num_classes)
+    if not 1 <= k <= candidates:
+        raise ValueError(f"k: expected 1 .. {candidates} (cameras x classes x pixels), got {k}")
     logits = dense_logits.detach().float().contiguous()  # sigmoid rounds alike in every layout
     heat = logits[:, :, :num_classes].sigmoid().flatten(0, 1)  # (B N, K, H, W)
     is_peak = heat == F.max_pool2d(heat, 3, stride=1, padding=1)

@@ -63,6 +63,7 @@ def centre_heatmap_targets(
     image_size: Sequence[float],
     feature_size: Sequence[int],
     num_classes: int = 10,
+    depth_support: float = 0.5,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Targets of `CentreHeatmapHead` for a batch.
 
@@ -70,15 +71,25 @@ def centre_heatmap_targets(
     ``image_size`` (H, W); the heatmap has ``feature_size`` (H_f, W_f) pixels over that image (pixel centre
     (i + 0.5) * H / H_f, as the sampling op reads features). Returns ``heatmap`` (B, N, K, H_f, W_f) in
     [0, 1] with exactly 1 at each visible centre's pixel (a Gaussian of sigma = 1/6 of the box's projected
-    extent around it, the max over overlapping boxes), ``depth`` (B, N, H_f, W_f) the log depth of the
-    nearest centre on a pixel and ``depth_mask`` (same shape, bool) where a centre lies.
+    extent around it, the max over overlapping boxes), ``depth`` (B, N, H_f, W_f) the log centre depth
+    of the box whose Gaussian is strongest on a pixel (the nearest of tied boxes) and ``depth_weight``
+    (same shape) that Gaussian's value where it is at least ``depth_support``, else 0.
+
+    Why a support and not only the centre pixels: a proposal (detr3d.proposals) reads the depth at its
+    heatmap peak, often a neighbour of the centre pixel, which centre-only supervision never trains (20
+    minutes of the demo: a +0.5 m bias along the ray at 15-30 m with it, none without). ``depth_support=1``
+    supervises the centre pixels alone.
     """
+    if not 0.0 < depth_support <= 1.0:
+        raise ValueError(f"depth_support: expected a number in (0, 1], got {depth_support!r}")
     B, N = lidar2img.shape[:2]
     Hf, Wf = int(feature_size[0]), int(feature_size[1])
     H, W = float(image_size[0]), float(image_size[1])
     dtype, device = lidar2img.dtype, lidar2img.device
     heatmap = lidar2img.new_zeros(B * N * num_classes * Hf * Wf)
     plane = torch.arange(Hf * Wf, device=device)
+    strongest = lidar2img.new_zeros(B * N * Hf * Wf)  # the max Gaussian over boxes of any class
+    supports = []  # per sample: its visible boxes' pixel indices (V, Hf * Wf), Gaussians, centre depths
     nearest = torch.full((B * N * Hf * Wf,), math.inf, dtype=dtype, device=device)
     rows = torch.arange(Hf, dtype=dtype, device=device)[None, :, None]
     cols = torch.arange(Wf, dtype=dtype, device=device)[None, None, :]
@@ -121,27 +132,33 @@ def centre_heatmap_targets(
         )  # (V, Hf, Wf), exactly 1 at (py, px)
         channel = (b * N + cam_idx) * num_classes + labels[box_idx].long()
         heatmap.scatter_reduce_(0, (channel[:, None] * (Hf * Wf) + plane).flatten(), blobs.flatten(), "amax")
-        pixel = ((b * N + cam_idx) * Hf + py.long()) * Wf + px.long()
-        nearest.scatter_reduce_(0, pixel, cz[cam_idx, box_idx], "amin")
+        pixels = ((b * N + cam_idx) * (Hf * Wf))[:, None] + plane
+        blobs = blobs.flatten(1)
+        strongest.scatter_reduce_(0, pixels.flatten(), blobs.flatten(), "amax")
+        supports.append((pixels, blobs, cz[cam_idx, box_idx]))
+    for pixels, blobs, centre_depth in supports:  # a pixel takes its strongest box's depth (ties: nearest)
+        wins = (blobs >= depth_support) & (blobs >= strongest[pixels])
+        nearest.scatter_reduce_(0, pixels[wins], centre_depth[:, None].expand_as(blobs)[wins], "amin")
     heatmap = heatmap.view(B, N, num_classes, Hf, Wf)
-    depth_mask = torch.isfinite(nearest).view(B, N, Hf, Wf)
-    depth = torch.where(depth_mask.flatten(), nearest, torch.ones_like(nearest)).log().view(B, N, Hf, Wf)
-    return heatmap, depth, depth_mask
+    supported = torch.isfinite(nearest)
+    depth = torch.where(supported, nearest, torch.ones_like(nearest)).log().view(B, N, Hf, Wf)
+    depth_weight = torch.where(supported, strongest, torch.zeros_like(strongest)).view(B, N, Hf, Wf)
+    return heatmap, depth, depth_weight
 
 
 def centre_heatmap_loss(
     prediction: Tensor,
     heatmap: Tensor,
     depth: Tensor,
-    depth_mask: Tensor,
+    depth_weight: Tensor,
     alpha: float = 2.0,
     beta: float = 4.0,
-    depth_weight: float = 1.0,
+    depth_loss_weight: float = 1.0,
     num_reduce: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
-    """CenterNet's penalty-reduced focal loss on the class channels plus L1 on log depth at the centres,
-    both divided by the number of centres (after ``num_reduce``, e.g. the mean over ranks; at least 1).
-    prediction (B, N, K + 1, H, W) logits."""
+    """CenterNet's penalty-reduced focal loss on the class channels plus L1 on log depth weighted by
+    ``depth_weight`` (`centre_heatmap_targets`), both divided by the number of centres (after
+    ``num_reduce``, e.g. the mean over ranks; at least 1). prediction (B, N, K + 1, H, W) logits."""
     num_classes = heatmap.shape[2]
     if prediction.shape[:2] != heatmap.shape[:2] or prediction.shape[2] != num_classes + 1:
         raise ValueError(
@@ -160,5 +177,5 @@ def centre_heatmap_loss(
         num = num_reduce(num)
     num = num.clamp(min=1.0)
     depth_pred = prediction[:, :, num_classes].float()
-    depth_loss = (depth_pred - depth).abs()[depth_mask].sum()
-    return (pos_loss + neg_loss + depth_weight * depth_loss) / num
+    depth_loss = ((depth_pred - depth).abs() * depth_weight).sum()
+    return (pos_loss + neg_loss + depth_loss_weight * depth_loss) / num

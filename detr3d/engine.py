@@ -792,7 +792,7 @@ def _dense_loss(
     """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
     from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
 
-    heatmap, depth, mask = centre_heatmap_targets(
+    heatmap, depth, depth_weight = centre_heatmap_targets(
         batch["gt_boxes"],
         batch["gt_labels"],
         batch["lidar2img"],
@@ -800,7 +800,7 @@ def _dense_loss(
         dense_logits.shape[-2:],
         num_classes=dense_logits.shape[2] - 1,
     )
-    return centre_heatmap_loss(dense_logits, heatmap, depth, mask, num_reduce=num_reduce)
+    return centre_heatmap_loss(dense_logits, heatmap, depth, depth_weight, num_reduce=num_reduce)
 
 
 def seconds_per_step(

@@ -18,23 +18,25 @@ def _box(x: float, y: float, z: float, size: float = 2.0) -> list[float]:
     return [x, y, z, size, size, size, 0.0, 0.0, 0.0]
 
 
-def _targets(boxes: list[list[float]], labels: list[int]):
+def _targets(boxes: list[list[float]], labels: list[int], **kwargs):
     return centre_heatmap_targets(
         [torch.tensor(boxes, dtype=torch.float64).reshape(-1, 9)],
         [torch.tensor(labels, dtype=torch.long)],
         pinhole_lidar2img(),
         IMAGE,
         FEATURE,
+        **kwargs,
     )
 
 
 def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
     # (20, -1.6, 0.8): u = 64 + 100 * 1.6 / 20 = 72, v = 32 - 100 * 0.8 / 20 = 28 -> feature pixel (3, 9).
-    heatmap, depth, mask = _targets([_box(20.0, -1.6, 0.8)], [3])
-    assert heatmap.shape == (1, 1, 10, *FEATURE) and depth.shape == mask.shape == (1, 1, *FEATURE)
+    heatmap, depth, weight = _targets([_box(20.0, -1.6, 0.8)], [3])
+    assert heatmap.shape == (1, 1, 10, *FEATURE) and depth.shape == weight.shape == (1, 1, *FEATURE)
     assert heatmap[0, 0, 3, 3, 9] == 1.0 and int(heatmap.eq(1.0).sum()) == 1
     assert heatmap[0, 0, [k for k in range(10) if k != 3]].abs().max() == 0  # other classes empty
-    assert mask.sum() == 1 and mask[0, 0, 3, 9]
+    # The neighbours' Gaussian (0.14) is below the default depth support of 0.5: the centre alone.
+    assert weight.count_nonzero() == 1 and weight[0, 0, 3, 9] == 1.0
     assert depth[0, 0, 3, 9] == pytest.approx(math.log(20.0))
     # A 2 m box at 19-21 m spans 100 * 2 / 19 = 10.5 image px = 1.3 feature px: sigma clamps to 0.5.
     assert heatmap[0, 0, 3, 3, 10] == pytest.approx(math.exp(-1 / (2 * 0.25)))
@@ -43,36 +45,57 @@ def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
 
 def test_large_near_box_gets_a_wide_gaussian():
     # A 6 m box at 10 m: corners from depth 7 to 13 m; x extent 100 * 3 / 7 * 2 = 85.7 image px = 10.7 px.
-    heatmap, _, _ = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
+    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
     sigma = (2 * FOCAL * 3.0 / 7.0) * (FEATURE[1] / IMAGE[1]) / 6.0
     peak_row, peak_col = 4, 8
     assert heatmap[0, 0, 0, peak_row, peak_col] == 1.0
-    assert heatmap[0, 0, 0, peak_row, peak_col + 2] == pytest.approx(math.exp(-4 / (2 * sigma**2)), rel=1e-6)
+    two_off = math.exp(-4 / (2 * sigma**2))  # 0.53
+    assert heatmap[0, 0, 0, peak_row, peak_col + 2] == pytest.approx(two_off, rel=1e-6)
+    # Depth is supervised where the Gaussian is at least 0.5, weighted by it, with the centre's depth.
+    assert weight[0, 0, peak_row, peak_col + 2] == pytest.approx(two_off, rel=1e-6)
+    assert weight[0, 0, peak_row, peak_col + 3] == 0.0  # exp(-9 / (2 sigma^2)) = 0.24
+    assert depth[0, 0, peak_row, peak_col + 2] == pytest.approx(math.log(10.0))
+    torch.testing.assert_close(weight, torch.where(heatmap[:, :, 0] >= 0.5, heatmap[:, :, 0], 0.0))
+    _, _, centre_only = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0], depth_support=1.0)
+    assert centre_only.count_nonzero() == 1 and centre_only[0, 0, peak_row, peak_col] == 1.0
 
 
 def test_behind_outside_and_nan_boxes_give_no_target():
-    heatmap, depth, mask = _targets(
+    heatmap, depth, weight = _targets(
         [_box(-10.0, 0.0, 0.0), _box(10.0, -30.0, 0.0), [math.nan] * 9, _box(0.05, 0.0, 0.0, 0.01)],
         [0, 1, 2, 3],
     )
-    assert heatmap.abs().max() == 0 and not mask.any() and depth.abs().max() == 0
+    assert heatmap.abs().max() == 0 and not weight.any() and depth.abs().max() == 0
 
 
 def test_nearest_centre_owns_the_depth_pixel_and_classes_keep_their_peaks():
-    heatmap, depth, mask = _targets([_box(40.0, -3.2, 1.6), _box(20.0, -1.6, 0.8)], [0, 5])
-    assert mask.sum() == 1 and depth[0, 0, 3, 9] == pytest.approx(math.log(20.0))
+    heatmap, depth, weight = _targets([_box(40.0, -3.2, 1.6), _box(20.0, -1.6, 0.8)], [0, 5])
+    assert weight.count_nonzero() == 1 and depth[0, 0, 3, 9] == pytest.approx(math.log(20.0))
     assert heatmap[0, 0, 0, 3, 9] == 1.0 and heatmap[0, 0, 5, 3, 9] == 1.0
 
 
+def test_the_stronger_gaussian_owns_the_depth_where_two_boxes_overlap():
+    # A large near box (centre pixel (4, 8), sigma 1.8 px) and a small far one two pixels to its right:
+    # on the far box's centre pixel its own Gaussian (1.0) beats the near box's (0.53), one pixel further
+    # left the near box's (0.85) beats the far one's (0.14).
+    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0), _box(40.0, -8.0, 0.0)], [0, 1])
+    assert heatmap[0, 0, 1, 4, 10] == 1.0
+    assert depth[0, 0, 4, 10] == pytest.approx(math.log(40.0)) and weight[0, 0, 4, 10] == 1.0
+    assert depth[0, 0, 4, 9] == pytest.approx(math.log(10.0))
+    assert weight[0, 0, 4, 9] == pytest.approx(float(heatmap[0, 0, 0, 4, 9]))
+    with pytest.raises(ValueError, match="depth_support"):
+        _targets([_box(10.0, 0.0, 0.0)], [0], depth_support=0.0)
+
+
 def test_loss_vanishes_for_perfect_logits_and_uses_the_normaliser():
-    heatmap, depth, mask = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
-    assert mask.sum() == 2
+    heatmap, depth, weight = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
+    assert weight.count_nonzero() == 2
     logits = torch.where(heatmap.eq(1.0), 30.0, -30.0)
     prediction = torch.cat((logits, depth[:, :, None]), dim=2)
-    assert float(centre_heatmap_loss(prediction, heatmap, depth, mask)) < 1e-6
+    assert float(centre_heatmap_loss(prediction, heatmap, depth, weight)) < 1e-6
     zero = torch.zeros_like(prediction)
-    plain = centre_heatmap_loss(zero, heatmap, depth, mask)
-    doubled = centre_heatmap_loss(zero, heatmap, depth, mask, num_reduce=lambda n: 2 * n)
+    plain = centre_heatmap_loss(zero, heatmap, depth, weight)
+    doubled = centre_heatmap_loss(zero, heatmap, depth, weight, num_reduce=lambda n: 2 * n)
     assert float(plain) > 1.0
     torch.testing.assert_close(doubled, plain / 2)
 
@@ -83,9 +106,9 @@ def test_targets_reject_labels_outside_the_classes():
 
 
 def test_loss_rejects_mismatched_predictions():
-    heatmap, depth, mask = _targets([_box(20.0, 0.0, 0.0)], [0])
+    heatmap, depth, weight = _targets([_box(20.0, 0.0, 0.0)], [0])
     with pytest.raises(ValueError, match="prediction"):
-        centre_heatmap_loss(torch.zeros(1, 1, 10, *FEATURE), heatmap, depth, mask)
+        centre_heatmap_loss(torch.zeros(1, 1, 10, *FEATURE), heatmap, depth, weight)
 
 
 def test_head_starts_at_the_focal_prior_and_20_m():

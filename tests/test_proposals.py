@@ -93,7 +93,7 @@ def test_the_heatmap_targets_round_trip_to_the_box_centres_on_the_real_rig():
     sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.14)[0]
     lidar2img, size = sample["lidar2img"][None].double(), sample["image_size"]
     feature = (size[0] // 8, size[1] // 8)
-    heatmap, depth, mask = centre_heatmap_targets(
+    heatmap, depth, depth_weight = centre_heatmap_targets(
         [sample["gt_boxes"].double()], [sample["gt_labels"]], lidar2img, size, feature
     )
     logits = torch.cat((torch.logit(heatmap.clamp(1e-4, 1 - 1e-4)), depth[:, :, None]), dim=2)
@@ -112,7 +112,7 @@ def test_the_heatmap_targets_round_trip_to_the_box_centres_on_the_real_rig():
             if gt[2] < 0.1:
                 continue
             col, row = int(gt[0] / gt[2] * feature[1] / size[1]), int(gt[1] / gt[2] * feature[0] / size[0])
-            if not (0 <= row < feature[0] and 0 <= col < feature[1]) or not mask[0, cam, row, col]:
+            if not (0 <= row < feature[0] and 0 <= col < feature[1]) or not depth_weight[0, cam, row, col]:
                 continue
             if depth[0, cam, row, col] != math.log(gt[2]):
                 continue  # another, nearer centre owns this pixel's depth

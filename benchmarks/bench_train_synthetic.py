@@ -2,9 +2,10 @@
 ``detr3d demo``) on the embedded dataset for a wall-clock budget, evaluating on the val split every few
 minutes of training.
 
-Prints and writes (JSON) rows of (minutes of training, samples seen, mAP, NDS, car AP@2m). The schedule
-(cosine over ``total_steps``) is fitted to the whole budget as in ``detr3d demo``, so the intermediate
-rows are points of one long run, not short runs of their own. Evaluation time is not counted as training.
+Prints and writes (JSON) rows of (minutes of training, samples seen, mAP, NDS, car AP@2m and @4m, mATE,
+mAOE). The schedule (cosine over ``total_steps``) is fitted to the whole budget as in ``detr3d demo``, so
+the intermediate rows are points of one long run, not short runs of their own. Evaluation time is not
+counted as training.
 
     python benchmarks/bench_train_synthetic.py --minutes 20 --eval-every 4 --out runs/bench
 """
@@ -77,12 +78,16 @@ def main() -> None:
             "mAP": result["mAP"],
             "NDS": result["NDS"],
             "car_AP@2m": result["per_class"]["car"]["AP@2.0"],
+            "car_AP@4m": result["per_class"]["car"]["AP@4.0"],
+            "mATE": result["mATE"],
+            "mAOE": result["mAOE"],
             "eval_s": round(time.perf_counter() - t0, 1),
         }
         rows.append(row)
         print(
             f"{row['minutes']:6.1f} min  {samples_seen:6d} samples  mAP {row['mAP']:.4f}  NDS {row['NDS']:.4f}  "
-            f"car AP@2m {row['car_AP@2m']:.4f}",
+            f"car AP@2m {row['car_AP@2m']:.3f} @4m {row['car_AP@4m']:.3f}  mATE {row['mATE']:.3f}  "
+            f"mAOE {row['mAOE']:.3f}",
             flush=True,
         )
         out.mkdir(parents=True, exist_ok=True)

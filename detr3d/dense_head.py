@@ -63,7 +63,7 @@ def centre_heatmap_targets(
     image_size: Sequence[float],
     feature_size: Sequence[int],
     num_classes: int = 10,
-    depth_support: float = 0.5,
+    depth_support: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Targets of `CentreHeatmapHead` for a batch.
 
@@ -75,10 +75,10 @@ def centre_heatmap_targets(
     of the box whose Gaussian is strongest on a pixel (the nearest of tied boxes) and ``depth_weight``
     (same shape) that Gaussian's value where it is at least ``depth_support``, else 0.
 
-    Why a support and not only the centre pixels: a proposal (detr3d.proposals) reads the depth at its
-    heatmap peak, often a neighbour of the centre pixel, which centre-only supervision never trains (20
-    minutes of the demo: a +0.5 m bias along the ray at 15-30 m with it, none without). ``depth_support=1``
-    supervises the centre pixels alone.
+    A support below 1 (``TrainConfig.dense_depth_support``) also trains the depth around each centre: a
+    proposal (detr3d.proposals) reads the depth at its heatmap peak, often a neighbour of the centre pixel.
+    The default (1: the centre pixels only) is what the demo was measured with; 0.5 removed a +0.5 m
+    depth bias at 15-30 m in a 20-minute run but gained nothing beyond the noise between runs.
     """
     if not 0.0 < depth_support <= 1.0:
         raise ValueError(f"depth_support: expected a number in (0, 1], got {depth_support!r}")

@@ -83,6 +83,8 @@ class TrainConfig:
     ``warmup_steps`` linear warm-up from ``warmup_ratio * lr``; ``checkpoint_every`` writes last.pth every
     so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps;
     ``dense_weight`` the weight of the auxiliary centre-heatmap loss (used only by models with a dense head);
+    ``dense_depth_support`` where its depth is supervised (`centre_heatmap_targets`: 1 = the centre pixels,
+    0.5 = also their neighbours whose Gaussian is at least 0.5);
     ``precision`` "bfloat16" runs the forward under CPU autocast (convolutions and linears in bfloat16, the
     sampling op and the losses in float32; parameters, gradients and optimiser state stay float32);
     ``tensorboard`` also writes the log's scalars to ``out_dir/tensorboard`` (needs the tensorboard package).
@@ -105,6 +107,7 @@ class TrainConfig:
     grid_mask: bool = True
     progress: bool = True
     dense_weight: float = 1.0
+    dense_depth_support: float = 1.0
     precision: str = "float32"
     tensorboard: bool = False
 
@@ -129,6 +132,10 @@ class TrainConfig:
                 raise ValueError(f"{name}: expected a non-negative number, got {value!r}")
         if not (isinstance(self.grad_clip, int | float) and self.grad_clip > 0):
             raise ValueError(f"grad_clip: expected a positive number, got {self.grad_clip!r}")
+        if not (isinstance(self.dense_depth_support, int | float) and 0.0 < self.dense_depth_support <= 1.0):
+            raise ValueError(
+                f"dense_depth_support: expected a number in (0, 1], got {self.dense_depth_support!r}"
+            )
         if not 0.0 < self.warmup_ratio <= 1.0:
             raise ValueError(f"warmup_ratio: expected a number in (0, 1], got {self.warmup_ratio!r}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:
@@ -656,7 +663,9 @@ def train(
             losses, loss_value = {}, math.nan
             # Outputs are checked first: the Hungarian matcher would fail on NaN costs less clearly.
             if not bad:
-                losses = _losses(outputs, batch, criterion, cfg.dense_weight, num_reduce)
+                losses = _losses(
+                    outputs, batch, criterion, cfg.dense_weight, num_reduce, cfg.dense_depth_support
+                )
                 loss_value = float(losses["loss"].detach())
             # All ranks raise together (a rank that skipped backward would leave the others in DDP's all-reduce).
             if distributed.all_reduce_max(bool(bad) or not math.isfinite(loss_value)):
@@ -775,11 +784,13 @@ def _losses(
     criterion: nn.Module,
     dense_weight: float,
     num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    dense_depth_support: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """The set loss of every layer, plus the dense head's loss when the model has one; total in "loss"."""
     losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
     if "dense_logits" in outputs[-1]:
-        losses["loss_dense"] = _dense_loss(outputs[-1]["dense_logits"], batch, num_reduce)
+        dense_logits = outputs[-1]["dense_logits"]
+        losses["loss_dense"] = _dense_loss(dense_logits, batch, num_reduce, dense_depth_support)
         losses["loss"] = losses["loss"] + dense_weight * losses["loss_dense"]
     return losses
 
@@ -788,6 +799,7 @@ def _dense_loss(
     dense_logits: torch.Tensor,
     batch: Mapping[str, Any],
     num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    depth_support: float = 1.0,
 ) -> torch.Tensor:
     """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
     from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
@@ -799,6 +811,7 @@ def _dense_loss(
         batch["image_size"],
         dense_logits.shape[-2:],
         num_classes=dense_logits.shape[2] - 1,
+        depth_support=depth_support,
     )
     return centre_heatmap_loss(dense_logits, heatmap, depth, depth_weight, num_reduce=num_reduce)
 

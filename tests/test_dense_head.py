@@ -10,6 +10,7 @@ import torch
 from pinhole_camera import FEATURE, FOCAL, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 from training_checks import read_log  # tests/ is on sys.path
 
+from detr3d import dense_head
 from detr3d.dense_head import CentreHeatmapHead, centre_heatmap_loss, centre_heatmap_targets
 from detr3d.engine import ModelConfig, TrainConfig, build_model, train
 
@@ -35,8 +36,9 @@ def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
     assert heatmap.shape == (1, 1, 10, *FEATURE) and depth.shape == weight.shape == (1, 1, *FEATURE)
     assert heatmap[0, 0, 3, 3, 9] == 1.0 and int(heatmap.eq(1.0).sum()) == 1
     assert heatmap[0, 0, [k for k in range(10) if k != 3]].abs().max() == 0  # other classes empty
-    # The neighbours' Gaussian (0.14) is below the default depth support of 0.5: the centre alone.
-    assert weight.count_nonzero() == 1 and weight[0, 0, 3, 9] == 1.0
+    assert weight.count_nonzero() == 1 and weight[0, 0, 3, 9] == 1.0  # by default: the centre alone
+    # The neighbours' Gaussian (0.14) is below a depth support of 0.5, too.
+    assert torch.equal(_targets([_box(20.0, -1.6, 0.8)], [3], depth_support=0.5)[2], weight)
     assert depth[0, 0, 3, 9] == pytest.approx(math.log(20.0))
     # A 2 m box at 19-21 m spans 100 * 2 / 19 = 10.5 image px = 1.3 feature px: sigma clamps to 0.5.
     assert heatmap[0, 0, 3, 3, 10] == pytest.approx(math.exp(-1 / (2 * 0.25)))
@@ -45,7 +47,7 @@ def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
 
 def test_large_near_box_gets_a_wide_gaussian():
     # A 6 m box at 10 m: corners from depth 7 to 13 m; x extent 100 * 3 / 7 * 2 = 85.7 image px = 10.7 px.
-    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
+    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0], depth_support=0.5)
     sigma = (2 * FOCAL * 3.0 / 7.0) * (FEATURE[1] / IMAGE[1]) / 6.0
     peak_row, peak_col = 4, 8
     assert heatmap[0, 0, 0, peak_row, peak_col] == 1.0
@@ -56,7 +58,7 @@ def test_large_near_box_gets_a_wide_gaussian():
     assert weight[0, 0, peak_row, peak_col + 3] == 0.0  # exp(-9 / (2 sigma^2)) = 0.24
     assert depth[0, 0, peak_row, peak_col + 2] == pytest.approx(math.log(10.0))
     torch.testing.assert_close(weight, torch.where(heatmap[:, :, 0] >= 0.5, heatmap[:, :, 0], 0.0))
-    _, _, centre_only = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0], depth_support=1.0)
+    _, _, centre_only = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
     assert centre_only.count_nonzero() == 1 and centre_only[0, 0, peak_row, peak_col] == 1.0
 
 
@@ -78,7 +80,9 @@ def test_the_stronger_gaussian_owns_the_depth_where_two_boxes_overlap():
     # A large near box (centre pixel (4, 8), sigma 1.8 px) and a small far one two pixels to its right:
     # on the far box's centre pixel its own Gaussian (1.0) beats the near box's (0.53), one pixel further
     # left the near box's (0.85) beats the far one's (0.14).
-    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0), _box(40.0, -8.0, 0.0)], [0, 1])
+    heatmap, depth, weight = _targets(
+        [_box(10.0, 0.0, 0.0, size=6.0), _box(40.0, -8.0, 0.0)], [0, 1], depth_support=0.5
+    )
     assert heatmap[0, 0, 1, 4, 10] == 1.0
     assert depth[0, 0, 4, 10] == pytest.approx(math.log(40.0)) and weight[0, 0, 4, 10] == 1.0
     assert depth[0, 0, 4, 9] == pytest.approx(math.log(10.0))
@@ -119,7 +123,7 @@ def test_head_starts_at_the_focal_prior_and_20_m():
     torch.testing.assert_close(out[:, :, 10], torch.full_like(out[:, :, 10], 3.0))
 
 
-def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path):
+def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path, monkeypatch):
     from detr3d.data.synthetic import SyntheticNuScenes, collate
 
     assert ModelConfig().dense_head is False and ModelConfig.cpu_demo().dense_head is True
@@ -132,10 +136,22 @@ def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path):
     model.eval()
     assert "dense_logits" not in model(batch["images"], batch["lidar2img"], batch["image_size"])[-1]
     before = model.dense_head.out.weight.detach().clone()
-    cfg = TrainConfig(total_steps=2, warmup_steps=1, log_every=1, progress=False, photometric=False)
+    supports = []
+
+    def recording_targets(*args, **kwargs):
+        supports.append(kwargs["depth_support"])
+        return centre_heatmap_targets(*args, **kwargs)
+
+    monkeypatch.setattr(dense_head, "centre_heatmap_targets", recording_targets)
+    cfg = TrainConfig(
+        total_steps=2, warmup_steps=1, log_every=1, progress=False, photometric=False, dense_depth_support=0.5
+    )
     with torch.random.fork_rng():
         train(model, data, cfg, tmp_path)
     assert not torch.equal(model.dense_head.out.weight, before)  # trained by its loss
+    assert supports == [0.5, 0.5]  # the configured depth support reaches the targets
+    with pytest.raises(ValueError, match="dense_depth_support"):
+        TrainConfig(dense_depth_support=0.0)
 
     rows = read_log(tmp_path)
     dense = [r["loss_dense"] for r in rows if r["event"] == "train"]

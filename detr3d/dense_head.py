@@ -1,5 +1,6 @@
 """Auxiliary image-space supervision of the FPN features: per camera, a class heatmap of projected box
-centres and the centres' log depth (CenterNet-style), trained next to the set loss.
+centres and the centres' log depth (CenterNet-style), optionally the boxes' heading relative to the
+viewing ray, trained next to the set loss.
 
 Why: the paper never trains its backbone from scratch. It starts from an FCOS3D checkpoint, a backbone
 already taught monocular 3D detection on nuScenes, so the features at a query's projected reference point
@@ -31,17 +32,24 @@ _MIN_DEPTH = 0.1
 
 
 class CentreHeatmapHead(nn.Module):
-    """FPN level -> per-camera ``(B, N, K + 1, H, W)``: K class-centre logits and one log-depth channel."""
+    """FPN level -> per-camera ``(B, N, K + 1, H, W)``: K class-centre logits and one log-depth channel,
+    with ``heading`` two more: (sin, cos) of the heading relative to the centre's azimuth from the lidar
+    origin (the angle the image shows), ``(B, N, K + 3, H, W)``."""
 
-    def __init__(self, in_channels: int, num_classes: int = 10, level: int = 0) -> None:
+    def __init__(
+        self, in_channels: int, num_classes: int = 10, level: int = 0, heading: bool = False
+    ) -> None:
         super().__init__()
         if level < 0:
             raise ValueError(f"level: expected a non-negative FPN level index, got {level}")
-        self.num_classes, self.level = num_classes, level
+        self.num_classes, self.level, self.heading = num_classes, level, heading
         self.conv = nn.Sequential(nn.Conv2d(in_channels, in_channels, 3, padding=1), nn.ReLU(inplace=True))
-        self.out = nn.Conv2d(in_channels, num_classes + 1, 1)
+        self.out = nn.Conv2d(in_channels, num_classes + (3 if heading else 1), 1)
         nn.init.zeros_(self.out.weight)
-        with torch.no_grad():  # start at the focal prior (as the class branch) and at depth e^3 = 20 m
+        nn.init.zeros_(self.out.bias)
+        with (
+            torch.no_grad()
+        ):  # start at the focal prior (as the class branch), at depth e^3 = 20 m, heading 0
             self.out.bias[:num_classes] = -math.log((1 - CLS_PRIOR_PROB) / CLS_PRIOR_PROB)
             self.out.bias[num_classes] = 3.0
 
@@ -64,7 +72,7 @@ def centre_heatmap_targets(
     feature_size: Sequence[int],
     num_classes: int = 10,
     depth_support: float = 1.0,
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Targets of `CentreHeatmapHead` for a batch.
 
     gt_boxes[b] (M, 9) and gt_labels[b] (M,) in the lidar frame; lidar2img (B, N, 4, 4) into an image of
@@ -73,7 +81,9 @@ def centre_heatmap_targets(
     [0, 1] with exactly 1 at each visible centre's pixel (a Gaussian of sigma = 1/6 of the box's projected
     extent around it, the max over overlapping boxes), ``depth`` (B, N, H_f, W_f) the log centre depth
     of the box whose Gaussian is strongest on a pixel (the nearest of tied boxes) and ``depth_weight``
-    (same shape) that Gaussian's value where it is at least ``depth_support``, else 0.
+    (same shape) that Gaussian's value where it is at least ``depth_support``, else 0, and ``heading``
+    (B, N, 2, H_f, W_f) the same box's (sin, cos) of its yaw minus the azimuth of its centre from the lidar
+    origin, zero where ``depth_weight`` is.
 
     A support below 1 (``TrainConfig.dense_depth_support``) also trains the depth around each centre: a
     proposal (detr3d.proposals) reads the depth at its heatmap peak, often a neighbour of the centre pixel.
@@ -135,15 +145,23 @@ def centre_heatmap_targets(
         pixels = ((b * N + cam_idx) * (Hf * Wf))[:, None] + plane
         blobs = blobs.flatten(1)
         strongest.scatter_reduce_(0, pixels.flatten(), blobs.flatten(), "amax")
-        supports.append((pixels, blobs, cz[cam_idx, box_idx]))
-    for pixels, blobs, centre_depth in supports:  # a pixel takes its strongest box's depth (ties: nearest)
+        relative_yaw = boxes[box_idx, 6] - torch.atan2(boxes[box_idx, 1], boxes[box_idx, 0])
+        supports.append((pixels, blobs, cz[cam_idx, box_idx], relative_yaw))
+    owners = []
+    for pixels, blobs, centre_depth, _ in supports:  # a pixel takes its strongest box's depth (ties: nearest)
         wins = (blobs >= depth_support) & (blobs >= strongest[pixels])
         nearest.scatter_reduce_(0, pixels[wins], centre_depth[:, None].expand_as(blobs)[wins], "amin")
+        owners.append(wins)
+    yaw = torch.zeros_like(strongest)
+    for (pixels, blobs, centre_depth, relative_yaw), wins in zip(supports, owners, strict=True):
+        wins &= centre_depth[:, None] == nearest[pixels]  # ... and that box's heading
+        yaw[pixels[wins]] = relative_yaw[:, None].expand_as(blobs)[wins]
     heatmap = heatmap.view(B, N, num_classes, Hf, Wf)
     supported = torch.isfinite(nearest)
     depth = torch.where(supported, nearest, torch.ones_like(nearest)).log().view(B, N, Hf, Wf)
     depth_weight = torch.where(supported, strongest, torch.zeros_like(strongest)).view(B, N, Hf, Wf)
-    return heatmap, depth, depth_weight
+    heading = (torch.stack((yaw.sin(), yaw.cos())) * supported).view(2, B, N, Hf, Wf).permute(1, 2, 0, 3, 4)
+    return heatmap, depth, depth_weight, heading
 
 
 def centre_heatmap_loss(
@@ -151,20 +169,28 @@ def centre_heatmap_loss(
     heatmap: Tensor,
     depth: Tensor,
     depth_weight: Tensor,
+    heading: Tensor | None = None,
     alpha: float = 2.0,
     beta: float = 4.0,
     depth_loss_weight: float = 1.0,
     num_reduce: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
-    """CenterNet's penalty-reduced focal loss on the class channels plus L1 on log depth weighted by
-    ``depth_weight`` (`centre_heatmap_targets`), both divided by the number of centres (after
-    ``num_reduce``, e.g. the mean over ranks; at least 1). prediction (B, N, K + 1, H, W) logits."""
+    """CenterNet's penalty-reduced focal loss on the class channels plus L1 on log depth (and on the
+    heading's sin, cos when the prediction has those channels) weighted by ``depth_weight``
+    (`centre_heatmap_targets`), all divided by the number of centres (after ``num_reduce``, e.g. the mean
+    over ranks; at least 1). prediction (B, N, K + 1, H, W) or (B, N, K + 3, H, W) logits."""
     num_classes = heatmap.shape[2]
-    if prediction.shape[:2] != heatmap.shape[:2] or prediction.shape[2] != num_classes + 1:
+    if prediction.shape[:2] != heatmap.shape[:2] or prediction.shape[2] not in (
+        num_classes + 1,
+        num_classes + 3,
+    ):
         raise ValueError(
-            f"prediction: expected (B, N, {num_classes + 1}, H, W) matching the targets "
+            f"prediction: expected (B, N, {num_classes + 1} or {num_classes + 3}, H, W) matching the targets "
             f"{tuple(heatmap.shape)}, got {tuple(prediction.shape)}"
         )
+    with_heading = prediction.shape[2] == num_classes + 3
+    if with_heading and heading is None:
+        raise ValueError("heading: expected the heading targets for a prediction with heading channels")
     logits = prediction[:, :, :num_classes].float()
     pos = heatmap.eq(1.0)
     log_p = F.logsigmoid(logits)
@@ -178,4 +204,8 @@ def centre_heatmap_loss(
     num = num.clamp(min=1.0)
     depth_pred = prediction[:, :, num_classes].float()
     depth_loss = ((depth_pred - depth).abs() * depth_weight).sum()
-    return (pos_loss + neg_loss + depth_loss_weight * depth_loss) / num
+    total = pos_loss + neg_loss + depth_loss_weight * depth_loss
+    if with_heading:
+        heading_pred = prediction[:, :, num_classes + 1 :].float()
+        total = total + ((heading_pred - heading).abs() * depth_weight[:, :, None]).sum()
+    return total / num

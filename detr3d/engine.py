@@ -171,6 +171,8 @@ class ModelConfig:
     proposal_queries: int = 0
     # yaw and velocity regressed relative to the viewing ray (Detr3DHead; not in the paper)
     ray_relative_heading: bool = False
+    # the dense head also predicts the ray-relative heading, and proposals start from it (not in the paper)
+    dense_heading: bool = False
 
     def __post_init__(self) -> None:
         if (
@@ -181,6 +183,8 @@ class ModelConfig:
             raise ValueError(f"proposal_queries: expected a non-negative int, got {self.proposal_queries!r}")
         if self.proposal_queries and not self.dense_head:
             raise ValueError("proposal_queries: needs dense_head=true (the proposals are its heatmap peaks)")
+        if self.dense_heading and not self.dense_head:
+            raise ValueError("dense_heading: needs dense_head=true (it adds channels to the dense head)")
         if not (isinstance(self.dropout, int | float) and 0.0 <= self.dropout < 1.0):
             raise ValueError(f"dropout: expected a number in [0, 1), got {self.dropout!r}")
         if self.reference_init not in REFERENCE_INITS:
@@ -789,8 +793,8 @@ def _losses(
     """The set loss of every layer, plus the dense head's loss when the model has one; total in "loss"."""
     losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
     if "dense_logits" in outputs[-1]:
-        dense_logits = outputs[-1]["dense_logits"]
-        losses["loss_dense"] = _dense_loss(dense_logits, batch, num_reduce, dense_depth_support)
+        dense_logits, num_classes = outputs[-1]["dense_logits"], outputs[-1]["cls_logits"].shape[-1]
+        losses["loss_dense"] = _dense_loss(dense_logits, batch, num_classes, num_reduce, dense_depth_support)
         losses["loss"] = losses["loss"] + dense_weight * losses["loss_dense"]
     return losses
 
@@ -798,22 +802,23 @@ def _losses(
 def _dense_loss(
     dense_logits: torch.Tensor,
     batch: Mapping[str, Any],
+    num_classes: int,
     num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
     depth_support: float = 1.0,
 ) -> torch.Tensor:
     """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
     from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
 
-    heatmap, depth, depth_weight = centre_heatmap_targets(
+    heatmap, depth, depth_weight, heading = centre_heatmap_targets(
         batch["gt_boxes"],
         batch["gt_labels"],
         batch["lidar2img"],
         batch["image_size"],
         dense_logits.shape[-2:],
-        num_classes=dense_logits.shape[2] - 1,
+        num_classes=num_classes,
         depth_support=depth_support,
     )
-    return centre_heatmap_loss(dense_logits, heatmap, depth, depth_weight, num_reduce=num_reduce)
+    return centre_heatmap_loss(dense_logits, heatmap, depth, depth_weight, heading, num_reduce=num_reduce)
 
 
 def seconds_per_step(

@@ -417,6 +417,15 @@ class Detr3DHead(nn.Module):
                 f"proposals['class_prior']: expected shape {(batch, self.num_proposals, self.num_classes)}, "
                 f"got {tuple(prior.shape)}"
             )
+        heading = proposals.get("heading_prior")
+        if heading is not None and (
+            tuple(heading.shape) != (batch, self.num_proposals, 2) or self.code_size < 8
+        ):
+            raise ValueError(
+                f"proposals['heading_prior']: expected shape {(batch, self.num_proposals, 2)} for a box code "
+                f"with (sin, cos) of the yaw (code_size >= 8, this head: {self.code_size}), "
+                f"got {tuple(heading.shape)}"
+            )
         labels = proposals["labels"]
         if labels.is_floating_point() or int(labels.min()) < 0 or int(labels.max()) >= self.num_classes:
             raise ValueError(f"proposals['labels']: expected class indices in [0, {self.num_classes})")
@@ -432,7 +441,9 @@ class Detr3DHead(nn.Module):
         ``proposals`` (only with ``num_proposals > 0``): ``reference_points`` (B, P, 3) in [0, 1] and class
         ``labels`` (B, P) of P = num_proposals extra queries per sample, appended after the learned ones,
         and optionally ``class_prior`` (B, P, num_classes), detached logits added to every layer's class
-        logits of those queries (the dense head's score of the peak: the decoder learns a correction).
+        logits of those queries (the dense head's score of the peak: the decoder learns a correction), and
+        ``heading_prior`` (B, P, 2), a detached (sin, cos) added to every layer's yaw entries of those
+        queries (the dense head's heading at the peak, likewise).
 
         Returns one dict per layer: ``cls_logits`` (B, Q, num_classes), ``box_code`` (B, Q, code_size) with
         centres in metres, ``reference_points`` (B, Q, 3) in [0, 1], the points the layer sampled at
@@ -452,8 +463,11 @@ class Detr3DHead(nn.Module):
             class_prior = proposals.get("class_prior")
             if class_prior is not None:  # zero for the learned queries
                 class_prior = F.pad(class_prior.detach(), (0, 0, self.num_queries, 0))
+            heading_prior = proposals.get("heading_prior")
+            if heading_prior is not None:  # onto the box code's (sin, cos) entries 6, 7 of the proposals
+                heading_prior = F.pad(heading_prior.detach(), (6, self.code_size - 8, self.num_queries, 0))
         else:
-            class_prior = None
+            class_prior = heading_prior = None
         # All layers sample the same levels: with the project's samplers they share one feature-gradient
         # buffer per level (detr3d_ops.SharedFeatures) instead of returning six dense gradients to sum.
         known = (detr3d_ops.feature_sampling, detr3d_ops.reference.feature_sampling)
@@ -465,6 +479,8 @@ class Detr3DHead(nn.Module):
         ):
             query = layer(query, query_pos, feats, reference, lidar2img, image_size)
             box_code, centre = self._box_code(reg_branch(query), reference)
+            if heading_prior is not None:
+                box_code = box_code + heading_prior.to(box_code.dtype)
             cls_logits = cls_branch(query)
             if class_prior is not None:
                 cls_logits = cls_logits + class_prior.to(cls_logits.dtype)

@@ -100,7 +100,8 @@ class Detr3D(nn.Module):
     ) -> list[dict[str, Tensor]]:
         """images (B, N, 3, H, W); lidar2img (B, N, 4, 4); image_size (H, W) the matrices project into
         (None: the images' own H, W) -> per-layer dicts (see `Detr3DHead.forward`); in training mode with a
-        dense head, the last dict also holds ``dense_logits`` (B, N, K + 1, H_f, W_f)."""
+        dense head, the last dict also holds ``dense_logits`` (B, N, K + 1, H_f, W_f), K + 3 channels with
+        its heading."""
         if image_size is None:
             image_size = tuple(images.shape[-2:])
         feats = self.extract_features(images)
@@ -164,13 +165,16 @@ def build_detr3d(
     dropout: float = 0.1,
     proposal_queries: int = 0,
     ray_relative_heading: bool = False,
+    dense_heading: bool = False,
 ) -> Detr3D:
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
     ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
     the auxiliary `CentreHeatmapHead` on the stride-8 level (its loss in training; not in the paper);
     ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.proposals;
     needs ``dense_head``; not in the paper); ``ray_relative_heading`` regresses yaw and velocity relative to
-    the viewing ray (`Detr3DHead`; not in the paper)."""
+    the viewing ray (`Detr3DHead`; not in the paper); ``dense_heading`` adds the ray-relative heading to the
+    dense head's targets and, with proposals, its value at each peak to that query's yaw (not in the
+    paper)."""
     if proposal_queries and not dense_head:
         raise ValueError("proposal_queries: needs dense_head=True (the proposals are its heatmap peaks)")
     backbone = ResNet(depth, out_indices=(0, 1, 2, 3), frozen_stages=frozen_stages, norm=norm, style=style)
@@ -188,5 +192,7 @@ def build_detr3d(
         num_proposals=proposal_queries,
         ray_relative_heading=ray_relative_heading,
     )
-    dense = CentreHeatmapHead(embed_dims, num_classes) if dense_head else None
+    if dense_heading and not dense_head:
+        raise ValueError("dense_heading: needs dense_head=True (it adds channels to the dense head)")
+    dense = CentreHeatmapHead(embed_dims, num_classes, heading=dense_heading) if dense_head else None
     return Detr3D(backbone, neck, head, channels_last=channels_last, dense_head=dense)

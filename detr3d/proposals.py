@@ -32,13 +32,16 @@ def peak_candidates(dense_logits: Tensor, num_classes: int) -> int:
 def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, Tensor]:
     """The ``k`` highest local maxima (3x3) of the class heatmaps over all cameras of each sample.
 
-    dense_logits (B, N, K + 1, H_f, W_f) (class logits, then log depth). Returns per sample (B, k):
-    ``scores`` (sigmoid), ``labels``, ``cams``, ``rows``, ``cols`` and ``log_depth`` at the peak. When a
-    sample has fewer than ``k`` local maxima the rest are its next-best pixels (shapes stay fixed).
+    dense_logits (B, N, K + 1, H_f, W_f) (class logits, then log depth) or (B, N, K + 3, H_f, W_f) (then
+    the ray-relative heading's sin, cos). Returns per sample (B, k): ``scores`` (sigmoid), ``labels``,
+    ``cams``, ``rows``, ``cols``, ``log_depth`` and ``class_logits`` at the peak, and ``heading`` (B, k, 2)
+    with the heading channels. When a sample has fewer than ``k`` local maxima the rest are its next-best
+    pixels (shapes stay fixed).
     """
-    if dense_logits.dim() != 5 or dense_logits.shape[2] != num_classes + 1:
+    if dense_logits.dim() != 5 or dense_logits.shape[2] not in (num_classes + 1, num_classes + 3):
         raise ValueError(
-            f"dense_logits: expected (B, N, {num_classes + 1}, H, W), got {tuple(dense_logits.shape)}"
+            f"dense_logits: expected (B, N, {num_classes + 1} or {num_classes + 3}, H, W), "
+            f"got {tuple(dense_logits.shape)}"
         )
     B, N, _, H, W = dense_logits.shape
     candidates = peak_candidates(dense_logits, num_classes)
@@ -55,7 +58,7 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
     rows = index // W % H
     cols = index % W
     batch = torch.arange(B, device=index.device)[:, None]
-    return {
+    peaks = {
         "scores": heat.reshape(B, -1).gather(1, index),
         "labels": labels,
         "cams": cams,
@@ -64,6 +67,9 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
         "log_depth": logits[batch, cams, num_classes, rows, cols],
         "class_logits": logits[batch, cams, :num_classes, rows, cols],
     }
+    if dense_logits.shape[2] == num_classes + 3:
+        peaks["heading"] = logits[batch, cams, num_classes + 1 :, rows, cols]
+    return peaks
 
 
 def lift_peaks(
@@ -109,7 +115,9 @@ def dense_proposals(
 ) -> dict[str, Tensor]:
     """``k`` proposals per sample from the dense head's output: ``reference_points`` (B, k, 3) in [0, 1]
     (pc_range-normalised, detached), ``labels`` (B, k) and ``scores`` (B, k) of the peaks, and
-    ``class_prior`` (B, k, num_classes): the peak's logit at its label, zero for the other classes."""
+    ``class_prior`` (B, k, num_classes): the peak's logit at its label, zero for the other classes; with
+    heading channels also ``heading_prior`` (B, k, 2): (sin, cos) of the lidar-frame yaw they predict at the
+    peak (their ray-relative angle plus the azimuth of the lifted point)."""
     if tuple(lidar2img.shape[:2]) != tuple(dense_logits.shape[:2]):
         raise ValueError(
             f"lidar2img: expected (B, N) = {tuple(dense_logits.shape[:2])} as dense_logits, "
@@ -123,4 +131,12 @@ def dense_proposals(
     labels = peaks["labels"]
     own = peaks["class_logits"].gather(2, labels[..., None])
     prior = torch.zeros_like(peaks["class_logits"]).scatter_(2, labels[..., None], own)
-    return {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}
+    out = {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}
+    if "heading" in peaks:
+        lo, hi = points.new_tensor(pc_range[:3]), points.new_tensor(pc_range[3:])
+        xyz = points * (hi - lo) + lo
+        yaw = torch.atan2(peaks["heading"][..., 0], peaks["heading"][..., 1]) + torch.atan2(
+            xyz[..., 1], xyz[..., 0]
+        )
+        out["heading_prior"] = torch.stack((yaw.sin(), yaw.cos()), dim=-1)
+    return out

@@ -32,7 +32,7 @@ def _targets(boxes: list[list[float]], labels: list[int], **kwargs):
 
 def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
     # (20, -1.6, 0.8): u = 64 + 100 * 1.6 / 20 = 72, v = 32 - 100 * 0.8 / 20 = 28 -> feature pixel (3, 9).
-    heatmap, depth, weight = _targets([_box(20.0, -1.6, 0.8)], [3])
+    heatmap, depth, weight, _ = _targets([_box(20.0, -1.6, 0.8)], [3])
     assert heatmap.shape == (1, 1, 10, *FEATURE) and depth.shape == weight.shape == (1, 1, *FEATURE)
     assert heatmap[0, 0, 3, 3, 9] == 1.0 and int(heatmap.eq(1.0).sum()) == 1
     assert heatmap[0, 0, [k for k in range(10) if k != 3]].abs().max() == 0  # other classes empty
@@ -47,7 +47,7 @@ def test_centre_lands_on_the_projected_pixel_with_its_log_depth():
 
 def test_large_near_box_gets_a_wide_gaussian():
     # A 6 m box at 10 m: corners from depth 7 to 13 m; x extent 100 * 3 / 7 * 2 = 85.7 image px = 10.7 px.
-    heatmap, depth, weight = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0], depth_support=0.5)
+    heatmap, depth, weight, _ = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0], depth_support=0.5)
     sigma = (2 * FOCAL * 3.0 / 7.0) * (FEATURE[1] / IMAGE[1]) / 6.0
     peak_row, peak_col = 4, 8
     assert heatmap[0, 0, 0, peak_row, peak_col] == 1.0
@@ -58,12 +58,12 @@ def test_large_near_box_gets_a_wide_gaussian():
     assert weight[0, 0, peak_row, peak_col + 3] == 0.0  # exp(-9 / (2 sigma^2)) = 0.24
     assert depth[0, 0, peak_row, peak_col + 2] == pytest.approx(math.log(10.0))
     torch.testing.assert_close(weight, torch.where(heatmap[:, :, 0] >= 0.5, heatmap[:, :, 0], 0.0))
-    _, _, centre_only = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
+    _, _, centre_only, _ = _targets([_box(10.0, 0.0, 0.0, size=6.0)], [0])
     assert centre_only.count_nonzero() == 1 and centre_only[0, 0, peak_row, peak_col] == 1.0
 
 
 def test_behind_outside_and_nan_boxes_give_no_target():
-    heatmap, depth, weight = _targets(
+    heatmap, depth, weight, _ = _targets(
         [_box(-10.0, 0.0, 0.0), _box(10.0, -30.0, 0.0), [math.nan] * 9, _box(0.05, 0.0, 0.0, 0.01)],
         [0, 1, 2, 3],
     )
@@ -71,7 +71,7 @@ def test_behind_outside_and_nan_boxes_give_no_target():
 
 
 def test_nearest_centre_owns_the_depth_pixel_and_classes_keep_their_peaks():
-    heatmap, depth, weight = _targets([_box(40.0, -3.2, 1.6), _box(20.0, -1.6, 0.8)], [0, 5])
+    heatmap, depth, weight, _ = _targets([_box(40.0, -3.2, 1.6), _box(20.0, -1.6, 0.8)], [0, 5])
     assert weight.count_nonzero() == 1 and depth[0, 0, 3, 9] == pytest.approx(math.log(20.0))
     assert heatmap[0, 0, 0, 3, 9] == 1.0 and heatmap[0, 0, 5, 3, 9] == 1.0
 
@@ -80,7 +80,7 @@ def test_the_stronger_gaussian_owns_the_depth_where_two_boxes_overlap():
     # A large near box (centre pixel (4, 8), sigma 1.8 px) and a small far one two pixels to its right:
     # on the far box's centre pixel its own Gaussian (1.0) beats the near box's (0.53), one pixel further
     # left the near box's (0.85) beats the far one's (0.14).
-    heatmap, depth, weight = _targets(
+    heatmap, depth, weight, _ = _targets(
         [_box(10.0, 0.0, 0.0, size=6.0), _box(40.0, -8.0, 0.0)], [0, 1], depth_support=0.5
     )
     assert heatmap[0, 0, 1, 4, 10] == 1.0
@@ -91,8 +91,38 @@ def test_the_stronger_gaussian_owns_the_depth_where_two_boxes_overlap():
         _targets([_box(10.0, 0.0, 0.0)], [0], depth_support=0.0)
 
 
+def test_heading_is_the_yaw_relative_to_the_centre_azimuth_where_depth_is_supervised():
+    # A 6 m box at (10, 0) facing +y (yaw 90 degrees) is seen from its side: relative heading 90 degrees;
+    # with the same yaw at (10, 2.5) (azimuth 14 degrees) it is 76 degrees, on every supported pixel.
+    for y in (0.0, 2.5):
+        box = _box(10.0, y, 0.0, size=6.0)
+        box[6] = math.pi / 2
+        _, _, weight, heading = _targets([box], [0], depth_support=0.5)
+        assert heading.shape == (1, 1, 2, *FEATURE) and weight.count_nonzero() > 1
+        on, relative = weight[0, 0] > 0, math.pi / 2 - math.atan2(y, 10.0)
+        for channel, expected in ((0, math.sin(relative)), (1, math.cos(relative))):
+            values = heading[0, 0, channel][on]
+            torch.testing.assert_close(values, torch.full_like(values, expected))
+        assert heading[0, 0, :, ~on].abs().max() == 0
+
+
+def test_heading_channels_add_a_weighted_l1_and_need_their_targets():
+    heatmap, depth, weight, heading = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
+    logits = torch.where(heatmap.eq(1.0), 30.0, -30.0)
+    perfect = torch.cat((logits, depth[:, :, None], heading), dim=2)
+    assert float(centre_heatmap_loss(perfect, heatmap, depth, weight, heading)) < 1e-6
+    off = perfect.clone()
+    off[:, :, 11] += 0.5  # the cos channel off by 0.5 on both centres (weight 1), divided by 2 centres
+    assert float(centre_heatmap_loss(off, heatmap, depth, weight, heading)) == pytest.approx(0.5, abs=1e-5)
+    with pytest.raises(ValueError, match="heading: expected"):
+        centre_heatmap_loss(perfect, heatmap, depth, weight)
+    head = CentreHeatmapHead(16, num_classes=10, heading=True)
+    out = head([torch.randn(2, 3, 16, *FEATURE)])
+    assert out.shape == (2, 3, 13, *FEATURE) and out[:, :, 11:].abs().max() == 0  # heading (0, 0) at first
+
+
 def test_loss_vanishes_for_perfect_logits_and_uses_the_normaliser():
-    heatmap, depth, weight = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
+    heatmap, depth, weight, _ = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
     assert weight.count_nonzero() == 2
     logits = torch.where(heatmap.eq(1.0), 30.0, -30.0)
     prediction = torch.cat((logits, depth[:, :, None]), dim=2)
@@ -110,7 +140,7 @@ def test_targets_reject_labels_outside_the_classes():
 
 
 def test_loss_rejects_mismatched_predictions():
-    heatmap, depth, weight = _targets([_box(20.0, 0.0, 0.0)], [0])
+    heatmap, depth, weight, _ = _targets([_box(20.0, 0.0, 0.0)], [0])
     with pytest.raises(ValueError, match="prediction"):
         centre_heatmap_loss(torch.zeros(1, 1, 10, *FEATURE), heatmap, depth, weight)
 

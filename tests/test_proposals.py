@@ -93,7 +93,7 @@ def test_the_heatmap_targets_round_trip_to_the_box_centres_on_the_real_rig():
     sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.14)[0]
     lidar2img, size = sample["lidar2img"][None].double(), sample["image_size"]
     feature = (size[0] // 8, size[1] // 8)
-    heatmap, depth, depth_weight = centre_heatmap_targets(
+    heatmap, depth, depth_weight, _ = centre_heatmap_targets(
         [sample["gt_boxes"].double()], [sample["gt_labels"]], lidar2img, size, feature
     )
     logits = torch.cat((torch.logit(heatmap.clamp(1e-4, 1 - 1e-4)), depth[:, :, None]), dim=2)
@@ -176,6 +176,74 @@ def test_the_class_prior_is_added_to_the_proposal_queries_only():
     assert prior.grad is None
     with pytest.raises(ValueError, match=r"class_prior'\]: expected shape \(1, 3, 10\)"):
         head(feats, lidar2img, (64, 96), {**proposals, "class_prior": prior[..., :9]})
+
+
+def test_the_heading_prior_is_added_to_the_proposals_yaw_entries_only():
+    torch.manual_seed(0)
+    head = Detr3DHead(num_queries=5, embed_dims=16, num_layers=2, num_cams=2, num_proposals=3).eval()
+    feats = [torch.randn(1, 2, 16, 8 >> i, 12 >> i) for i in range(4)]
+    lidar2img = torch.eye(4).expand(1, 2, 4, 4).clone()
+    proposals = {"reference_points": torch.rand(1, 3, 3), "labels": torch.tensor([[0, 9, 4]])}
+    prior = torch.randn(1, 3, 2, requires_grad=True)
+    plain = head(feats, lidar2img, (64, 96), proposals)
+    with_prior = head(feats, lidar2img, (64, 96), {**proposals, "heading_prior": prior})
+    for a, b in zip(plain, with_prior, strict=True):
+        assert torch.equal(a["cls_logits"], b["cls_logits"])
+        difference = b["box_code"] - a["box_code"]
+        torch.testing.assert_close(difference[:, 5:, 6:8], prior.detach())
+        assert (
+            difference[:, :5].abs().max() == 0 and difference[..., [0, 1, 2, 3, 4, 5, 8, 9]].abs().max() == 0
+        )
+    with_prior[-1]["box_code"].sum().backward()
+    assert prior.grad is None
+    with pytest.raises(ValueError, match=r"heading_prior'\]: expected shape \(1, 3, 2\)"):
+        head(feats, lidar2img, (64, 96), {**proposals, "heading_prior": prior[:, :2]})
+
+
+def test_proposals_turn_the_dense_heading_into_a_lidar_frame_yaw():
+    # Camera looking along lidar +x (u right = -y, v down = -z): a peak right of the image centre lies at
+    # azimuth atan2(y, x) < 0; a ray-relative heading of +90 degrees there is yaw 90 degrees + azimuth.
+    logits = torch.full((1, 1, 13, *FEATURE), -8.0)
+    logits[0, 0, 10] = math.log(20.0)
+    relative = math.pi / 2
+    logits[0, 0, 11], logits[0, 0, 12] = 3.0 * math.sin(relative), 3.0 * math.cos(relative)  # any scale
+    logits[0, 0, 2, 3, 11] = 4.0  # one peak of class 2 at row 3, col 11
+    lidar2img = pinhole_lidar2img()
+    out = dense_proposals(logits, lidar2img, IMAGE, PC_RANGE, 10, 1)
+    lo, hi = torch.tensor(PC_RANGE[:3]), torch.tensor(PC_RANGE[3:])
+    x, y, _ = (out["reference_points"][0, 0] * (hi - lo) + lo).tolist()
+    assert y < 0
+    yaw = relative + math.atan2(y, x)
+    expected = torch.tensor([math.sin(yaw), math.cos(yaw)], dtype=torch.float64)
+    torch.testing.assert_close(out["heading_prior"][0, 0], expected)
+    assert "heading_prior" not in dense_proposals(logits[:, :, :11], lidar2img, IMAGE, PC_RANGE, 10, 1)
+
+
+def test_model_with_dense_heading_starts_its_proposals_at_the_dense_heading():
+    cfg = ModelConfig.cpu_demo(
+        num_queries=4, num_layers=1, embed_dims=32, proposal_queries=5, dense_heading=True
+    )
+    model = build_model(cfg).eval()
+    sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.06)[0]
+    images, lidar2img = sample["images"][None], sample["lidar2img"][None]
+    with torch.no_grad():
+        dense = model.dense_head(model.extract_features(images))
+        out = model(images, lidar2img, sample["image_size"])
+        plain = model.head(
+            model.extract_features(images),
+            lidar2img,
+            sample["image_size"],
+            {
+                k: v
+                for k, v in dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5).items()
+                if k != "heading_prior"
+            },
+        )
+    assert dense.shape[2] == 13
+    prior = dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5)["heading_prior"]
+    torch.testing.assert_close(out[-1]["box_code"][:, 4:, 6:8] - plain[-1]["box_code"][:, 4:, 6:8], prior)
+    with pytest.raises(ValueError, match="dense_heading: needs dense_head"):
+        ModelConfig.cpu_demo(dense_heading=True, dense_head=False, proposal_queries=0)
 
 
 def test_peaks_carry_every_class_logit_of_their_pixel():

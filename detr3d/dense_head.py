@@ -46,10 +46,8 @@ class CentreHeatmapHead(nn.Module):
         self.conv = nn.Sequential(nn.Conv2d(in_channels, in_channels, 3, padding=1), nn.ReLU(inplace=True))
         self.out = nn.Conv2d(in_channels, num_classes + (3 if heading else 1), 1)
         nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
-        with (
-            torch.no_grad()
-        ):  # start at the focal prior (as the class branch), at depth e^3 = 20 m, heading 0
+        nn.init.zeros_(self.out.bias)  # heading (0, 0); classes at the focal prior, depth at e^3 = 20 m
+        with torch.no_grad():
             self.out.bias[:num_classes] = -math.log((1 - CLS_PRIOR_PROB) / CLS_PRIOR_PROB)
             self.out.bias[num_classes] = 3.0
 

@@ -159,12 +159,18 @@ def test_head_appends_the_proposals_after_the_learned_queries():
         Detr3DHead(num_proposals=-1)
 
 
-def test_the_class_prior_is_added_to_the_proposal_queries_only():
+def _head_with_three_proposals():
+    """A small eval-mode head (5 learned queries + 3 proposals, 2 cameras), its inputs and proposals."""
     torch.manual_seed(0)
     head = Detr3DHead(num_queries=5, embed_dims=16, num_layers=2, num_cams=2, num_proposals=3).eval()
     feats = [torch.randn(1, 2, 16, 8 >> i, 12 >> i) for i in range(4)]
     lidar2img = torch.eye(4).expand(1, 2, 4, 4).clone()
     proposals = {"reference_points": torch.rand(1, 3, 3), "labels": torch.tensor([[0, 9, 4]])}
+    return head, feats, lidar2img, proposals
+
+
+def test_the_class_prior_is_added_to_the_proposal_queries_only():
+    head, feats, lidar2img, proposals = _head_with_three_proposals()
     prior = torch.randn(1, 3, 10, requires_grad=True)
     plain = head(feats, lidar2img, (64, 96), proposals)
     with_prior = head(feats, lidar2img, (64, 96), {**proposals, "class_prior": prior})
@@ -179,11 +185,7 @@ def test_the_class_prior_is_added_to_the_proposal_queries_only():
 
 
 def test_the_heading_prior_is_added_to_the_proposals_yaw_entries_only():
-    torch.manual_seed(0)
-    head = Detr3DHead(num_queries=5, embed_dims=16, num_layers=2, num_cams=2, num_proposals=3).eval()
-    feats = [torch.randn(1, 2, 16, 8 >> i, 12 >> i) for i in range(4)]
-    lidar2img = torch.eye(4).expand(1, 2, 4, 4).clone()
-    proposals = {"reference_points": torch.rand(1, 3, 3), "labels": torch.tensor([[0, 9, 4]])}
+    head, feats, lidar2img, proposals = _head_with_three_proposals()
     prior = torch.randn(1, 3, 2, requires_grad=True)
     plain = head(feats, lidar2img, (64, 96), proposals)
     with_prior = head(feats, lidar2img, (64, 96), {**proposals, "heading_prior": prior})
@@ -227,20 +229,13 @@ def test_model_with_dense_heading_starts_its_proposals_at_the_dense_heading():
     sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.06)[0]
     images, lidar2img = sample["images"][None], sample["lidar2img"][None]
     with torch.no_grad():
-        dense = model.dense_head(model.extract_features(images))
+        feats = model.extract_features(images)
+        dense = model.dense_head(feats)
+        proposals = dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5)
+        prior = proposals.pop("heading_prior")
         out = model(images, lidar2img, sample["image_size"])
-        plain = model.head(
-            model.extract_features(images),
-            lidar2img,
-            sample["image_size"],
-            {
-                k: v
-                for k, v in dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5).items()
-                if k != "heading_prior"
-            },
-        )
+        plain = model.head(feats, lidar2img, sample["image_size"], proposals)
     assert dense.shape[2] == 13
-    prior = dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5)["heading_prior"]
     torch.testing.assert_close(out[-1]["box_code"][:, 4:, 6:8] - plain[-1]["box_code"][:, 4:, 6:8], prior)
     with pytest.raises(ValueError, match="dense_heading: needs dense_head"):
         ModelConfig.cpu_demo(dense_heading=True, dense_head=False, proposal_queries=0)

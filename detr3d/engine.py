@@ -84,7 +84,8 @@ class TrainConfig:
     so many steps (and always at the end); ``log_every`` a log.jsonl line every so many steps;
     ``dense_weight`` the weight of the auxiliary centre-heatmap loss (used only by models with a dense head);
     ``dense_depth_support`` where its depth is supervised (`centre_heatmap_targets`: 1 = the centre pixels,
-    0.5 = also their neighbours whose Gaussian is at least 0.5);
+    0.5 = also their neighbours whose Gaussian is at least 0.5); ``dense_depth_weight`` the weight of its
+    depth L1 against its heatmap focal loss (`centre_heatmap_loss`; see the default's comment);
     ``precision`` "bfloat16" runs the forward under CPU autocast (convolutions and linears in bfloat16, the
     sampling op and the losses in float32; parameters, gradients and optimiser state stay float32);
     ``tensorboard`` also writes the log's scalars to ``out_dir/tensorboard`` (needs the tensorboard package).
@@ -108,6 +109,10 @@ class TrainConfig:
     progress: bool = True
     dense_weight: float = 1.0
     dense_depth_support: float = 1.0
+    # 5, not the plain sum's 1: measured on the embedded data (20 minutes, 60 val samples) it cut the dense
+    # head's relative depth error from 9% to 7% and the cars' error along the ray by a fifth (car AP@2m
+    # 0.35-0.41 -> 0.53); the depth is what the proposals' 3D points and the decoder's features rest on.
+    dense_depth_weight: float = 5.0
     precision: str = "float32"
     tensorboard: bool = False
 
@@ -126,6 +131,7 @@ class TrainConfig:
             "num_workers",
             "seed",
             "dense_weight",
+            "dense_depth_weight",
         ):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
@@ -668,7 +674,13 @@ def train(
             # Outputs are checked first: the Hungarian matcher would fail on NaN costs less clearly.
             if not bad:
                 losses = _losses(
-                    outputs, batch, criterion, cfg.dense_weight, num_reduce, cfg.dense_depth_support
+                    outputs,
+                    batch,
+                    criterion,
+                    cfg.dense_weight,
+                    num_reduce,
+                    cfg.dense_depth_support,
+                    cfg.dense_depth_weight,
                 )
                 loss_value = float(losses["loss"].detach())
             # All ranks raise together (a rank that skipped backward would leave the others in DDP's all-reduce).
@@ -789,12 +801,15 @@ def _losses(
     dense_weight: float,
     num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
     dense_depth_support: float = 1.0,
+    dense_depth_weight: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """The set loss of every layer, plus the dense head's loss when the model has one; total in "loss"."""
     losses = criterion(outputs, _targets(batch), num_boxes_reduce=num_reduce)
     if "dense_logits" in outputs[-1]:
         dense_logits, num_classes = outputs[-1]["dense_logits"], outputs[-1]["cls_logits"].shape[-1]
-        losses["loss_dense"] = _dense_loss(dense_logits, batch, num_classes, num_reduce, dense_depth_support)
+        losses["loss_dense"] = _dense_loss(
+            dense_logits, batch, num_classes, num_reduce, dense_depth_support, dense_depth_weight
+        )
         losses["loss"] = losses["loss"] + dense_weight * losses["loss_dense"]
     return losses
 
@@ -805,6 +820,7 @@ def _dense_loss(
     num_classes: int,
     num_reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
     depth_support: float = 1.0,
+    depth_loss_weight: float = 1.0,
 ) -> torch.Tensor:
     """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
     from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
@@ -818,7 +834,15 @@ def _dense_loss(
         num_classes=num_classes,
         depth_support=depth_support,
     )
-    return centre_heatmap_loss(dense_logits, heatmap, depth, depth_weight, heading, num_reduce=num_reduce)
+    return centre_heatmap_loss(
+        dense_logits,
+        heatmap,
+        depth,
+        depth_weight,
+        heading,
+        depth_loss_weight=depth_loss_weight,
+        num_reduce=num_reduce,
+    )
 
 
 def seconds_per_step(

@@ -134,6 +134,20 @@ def test_loss_vanishes_for_perfect_logits_and_uses_the_normaliser():
     torch.testing.assert_close(doubled, plain / 2)
 
 
+def test_depth_loss_weight_scales_only_the_depth_term():
+    heatmap, depth, weight, _ = _targets([_box(20.0, -1.6, 0.8), _box(30.0, 6.0, 0.0)], [3, 7])
+    logits = torch.where(heatmap.eq(1.0), 30.0, -30.0)
+    prediction = torch.cat((logits, depth[:, :, None] + 0.2), dim=2)  # log depth 0.2 off on both centres
+    assert float(centre_heatmap_loss(prediction, heatmap, depth, weight)) == pytest.approx(0.2, abs=1e-5)
+    weighted = centre_heatmap_loss(prediction, heatmap, depth, weight, depth_loss_weight=5.0)
+    assert float(weighted) == pytest.approx(1.0, abs=1e-5)
+    prediction[:, :, 3] = 0.0  # class 3's logits at 0: the focal term is the same at any depth weight
+    focal = centre_heatmap_loss(prediction, heatmap, depth, weight, depth_loss_weight=0.0)
+    torch.testing.assert_close(
+        centre_heatmap_loss(prediction, heatmap, depth, weight, depth_loss_weight=5.0), focal + 1.0
+    )
+
+
 def test_targets_reject_labels_outside_the_classes():
     with pytest.raises(ValueError, match=r"gt_labels\[0\]"):
         _targets([_box(20.0, 0.0, 0.0)], [10])
@@ -166,22 +180,36 @@ def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path, 
     model.eval()
     assert "dense_logits" not in model(batch["images"], batch["lidar2img"], batch["image_size"])[-1]
     before = model.dense_head.out.weight.detach().clone()
-    supports = []
+    supports, depth_weights = [], []
 
     def recording_targets(*args, **kwargs):
         supports.append(kwargs["depth_support"])
         return centre_heatmap_targets(*args, **kwargs)
 
+    def recording_loss(*args, **kwargs):
+        depth_weights.append(kwargs["depth_loss_weight"])
+        return centre_heatmap_loss(*args, **kwargs)
+
     monkeypatch.setattr(dense_head, "centre_heatmap_targets", recording_targets)
+    monkeypatch.setattr(dense_head, "centre_heatmap_loss", recording_loss)
     cfg = TrainConfig(
-        total_steps=2, warmup_steps=1, log_every=1, progress=False, photometric=False, dense_depth_support=0.5
+        total_steps=2,
+        warmup_steps=1,
+        log_every=1,
+        progress=False,
+        photometric=False,
+        dense_depth_support=0.5,
+        dense_depth_weight=3.0,
     )
     with torch.random.fork_rng():
         train(model, data, cfg, tmp_path)
     assert not torch.equal(model.dense_head.out.weight, before)  # trained by its loss
     assert supports == [0.5, 0.5]  # the configured depth support reaches the targets
+    assert depth_weights == [3.0, 3.0]  # ... and the configured depth weight the loss
     with pytest.raises(ValueError, match="dense_depth_support"):
         TrainConfig(dense_depth_support=0.0)
+    with pytest.raises(ValueError, match="dense_depth_weight"):
+        TrainConfig(dense_depth_weight=-1.0)
 
     rows = read_log(tmp_path)
     dense = [r["loss_dense"] for r in rows if r["event"] == "train"]

@@ -173,8 +173,9 @@ def centre_heatmap_loss(
     depth_loss_weight: float = 1.0,
     num_reduce: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
-    """CenterNet's penalty-reduced focal loss on the class channels plus L1 on log depth (and on the
-    heading's sin, cos when the prediction has those channels) weighted by ``depth_weight``
+    """CenterNet's penalty-reduced focal loss on the class channels plus ``depth_loss_weight`` times L1 on
+    log depth (training passes ``TrainConfig.dense_depth_weight``, 5) and L1 on the heading's sin, cos when
+    the prediction has those channels, both weighted per pixel by ``depth_weight``
     (`centre_heatmap_targets`), all divided by the number of centres (after ``num_reduce``, e.g. the mean
     over ranks; at least 1). prediction (B, N, K + 1, H, W) or (B, N, K + 3, H, W) logits."""
     num_classes = heatmap.shape[2]

@@ -109,9 +109,9 @@ class TrainConfig:
     progress: bool = True
     dense_weight: float = 1.0
     dense_depth_support: float = 1.0
-    # 5, not the plain sum's 1: measured on the embedded data (20 minutes, 60 val samples) it cut the dense
-    # head's relative depth error from 9% to 7% and the cars' error along the ray by a fifth (car AP@2m
-    # 0.35-0.41 -> 0.53); the depth is what the proposals' 3D points and the decoder's features rest on.
+    # 5, not the plain sum's 1: on the embedded data (20-minute runs) it cut the dense head's relative depth
+    # error from 9% to 7% and the cars' error along the ray by a fifth (car AP@2m 0.35-0.41 -> 0.43-0.53,
+    # three runs each; README); the proposals' 3D points and the decoder's features rest on that depth.
     dense_depth_weight: float = 5.0
     precision: str = "float32"
     tensorboard: bool = False

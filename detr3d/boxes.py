@@ -30,6 +30,13 @@ BOX_DIM = 9
 CODE_DIM = 10
 
 
+def range_to_metres(points: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
+    """Points ``(..., 3)`` normalised by ``pc_range`` into [0, 1] (reference points, lifted proposals) ->
+    metres in the lidar frame."""
+    lo = points.new_tensor(pc_range[:3])
+    return points * (points.new_tensor(pc_range[3:]) - lo) + lo
+
+
 # --------------------------------------------------------------------------------------------- box code
 
 

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import detr3d_ops
-from detr3d.boxes import CODE_DIM, PC_RANGE
+from detr3d.boxes import CODE_DIM, PC_RANGE, range_to_metres
 
 __all__ = ["DecoderLayer", "Detr3DCrossAttention", "Detr3DHead", "Sampler", "inverse_sigmoid"]
 
@@ -368,8 +368,7 @@ class Detr3DHead(nn.Module):
         in [0, 1])."""
         offsets = torch.cat((reg[..., 0:2], reg[..., 4:5]), -1)
         centre = (offsets + inverse_sigmoid(reference_points)).sigmoid()
-        lo = centre.new_tensor(self.pc_range[:3])
-        metric = centre * (centre.new_tensor(self.pc_range[3:]) - lo) + lo
+        metric = range_to_metres(centre, self.pc_range)
         rest = reg[..., 5:]
         if self.ray_relative_heading:
             rest = _rotate_heading(rest, torch.atan2(metric[..., 1], metric[..., 0]).detach())

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from detr3d.boxes import range_to_metres
+
 __all__ = ["peak_candidates", "heatmap_peaks", "lift_peaks", "dense_proposals"]
 
 
@@ -133,8 +135,7 @@ def dense_proposals(
     prior = torch.zeros_like(peaks["class_logits"]).scatter_(2, labels[..., None], own)
     out = {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}
     if "heading" in peaks:
-        lo, hi = points.new_tensor(pc_range[:3]), points.new_tensor(pc_range[3:])
-        xyz = points * (hi - lo) + lo
+        xyz = range_to_metres(points, pc_range)
         yaw = torch.atan2(peaks["heading"][..., 0], peaks["heading"][..., 1]) + torch.atan2(
             xyz[..., 1], xyz[..., 0]
         )

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from detr3d.boxes import BOX_DIM, POST_CENTER_RANGE, box_corners, decode_predictions
+from detr3d.boxes import BOX_DIM, POST_CENTER_RANGE, box_corners, decode_predictions, range_to_metres
 from detr3d.classes import CLASSES
 
 __all__ = [
@@ -159,9 +159,7 @@ def _raw_sample(dataset: Any, index: int) -> tuple[dict[str, Any], torch.Tensor]
 
 
 def _metres(points: torch.Tensor, pc_range: Sequence[float]) -> np.ndarray:
-    lo = points.new_tensor(pc_range[:3])
-    hi = points.new_tensor(pc_range[3:])
-    return (points * (hi - lo) + lo).detach().cpu().double().numpy()
+    return range_to_metres(points, pc_range).detach().cpu().double().numpy()
 
 
 @torch.no_grad()

@@ -40,7 +40,7 @@ setup(
     version="0.1.0",
     description="DETR3D multi-camera 3D detection on a fused, CPU-vectorised feature-sampling operator",
     packages=find_packages(include=["detr3d", "detr3d.*", "detr3d_ops", "detr3d_ops.*"]),
-    package_data={"detr3d": ["data/*.json", "configs/*.json", "configs/*.yaml"]},
+    package_data={"detr3d": ["datasets/*.json", "configs/*.json"]},
     python_requires=">=3.10",
     install_requires=["torch>=2.4", "numpy", "scipy", "tqdm"],
     extras_require={

@@ -17,13 +17,13 @@ from pathlib import Path
 import torch
 
 import detr3d_ops
-from detr3d.head import Detr3DHead
-from detr3d.loss import SetCriterion
+from detr3d.models.head import Detr3DHead
+from detr3d.models.loss import SetCriterion
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_sampling import IMAGE_SIZE, LEVEL_SIZES, interleaved  # noqa: E402
 
-from detr3d.data.rig import camera_rig  # noqa: E402
+from detr3d.datasets.rig import camera_rig  # noqa: E402
 
 
 def targets(num_boxes: int, gen: torch.Generator) -> list[dict[str, torch.Tensor]]:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 
 import detr3d_ops
-from detr3d.data.rig import camera_rig
+from detr3d.datasets.rig import camera_rig
 from detr3d_ops import reference
 
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from detr3d.cli import DEMO_TRAIN, demo_image_scale, demo_precision
-from detr3d.data.synthetic import SyntheticNuScenes
+from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.engine import (
     PRECISIONS,
     ModelConfig,

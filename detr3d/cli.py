@@ -22,8 +22,8 @@ from typing import Any
 
 import torch
 
-from detr3d import distributed, nuscenes_cli
-from detr3d.data.synthetic import DEFAULT_NUM_SAMPLES, SyntheticNuScenes
+from detr3d import nuscenes_cli
+from detr3d.datasets.synthetic import DEFAULT_NUM_SAMPLES, SyntheticNuScenes
 from detr3d.engine import (
     PRECISIONS,
     CheckpointError,
@@ -37,7 +37,8 @@ from detr3d.engine import (
     seconds_per_step,
     train,
 )
-from detr3d.eval import format_table
+from detr3d.evaluation.metric import format_table
+from detr3d.training import distributed
 
 __all__ = ["main"]
 
@@ -638,7 +639,7 @@ _COMMANDS.update(nuscenes_cli.COMMANDS)
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code. Under `torchrun`, ``train`` runs as one rank of a
-    distributed job (detr3d.distributed); the other commands refuse to run with WORLD_SIZE > 1."""
+    distributed job (detr3d.training.distributed); the other commands refuse to run with WORLD_SIZE > 1."""
     args = _parser().parse_args(argv)
     _set_threads(getattr(args, "threads", None))
     try:

@@ -296,7 +296,7 @@ def build_dataset(data: DataConfig, seed: int = 0, split: str | None = None) -> 
     if data.dataset == "nuscenes":
         if not data.root:
             raise ValueError("data.root: required with data.dataset = 'nuscenes'")
-        from detr3d.data.nuscenes import build_nuscenes_dataset
+        from detr3d.datasets.nuscenes import build_nuscenes_dataset
 
         return build_nuscenes_dataset(
             data.root,
@@ -305,7 +305,7 @@ def build_dataset(data: DataConfig, seed: int = 0, split: str | None = None) -> 
             image_scale=data.image_scale,
             normalization=data.normalization or "pytorch",
         )
-    from detr3d.data.synthetic import SyntheticNuScenes
+    from detr3d.datasets.synthetic import SyntheticNuScenes
 
     return SyntheticNuScenes(
         split or "train", num_samples=data.num_samples, image_scale=data.image_scale or 0.14, seed=seed

@@ -49,7 +49,7 @@ box parametrisation, and velocity was always the global velocity rotated into th
 the heading), so predicted velocities keep their meaning.
 
 Deformable convolutions: the R101 model has DCNv2 in the 3x3 ``conv2`` of layer3 and layer4. Their
-``conv2.weight`` maps onto the plain convs of `detr3d.backbone.ResNet`; the ``conv2.conv_offset.*`` keys are
+``conv2.weight`` maps onto the plain convs of `detr3d.models.backbone.ResNet`; the ``conv2.conv_offset.*`` keys are
 reported as not mapped, and the converted network is then NOT equivalent to the original (zero offsets and
 unit masks replace the learned ones). Any other key that has no mapping is an error.
 """
@@ -333,7 +333,7 @@ def convert_checkpoint(
     class_names: Sequence[str] | None = None,
     style: str | None = None,
 ) -> tuple[dict[str, torch.Tensor], ConversionReport]:
-    """Rename and transform a published DETR3D state dict for `detr3d.model.Detr3D`.
+    """Rename and transform a published DETR3D state dict for `detr3d.models.detector.Detr3D`.
 
     ``state_dict``: the source state dict (or an mmcv checkpoint with ``state_dict`` / ``meta``; a
     ``module.`` prefix on every key is stripped). ``box_convention``: see the module doc (default: the

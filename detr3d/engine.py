@@ -8,7 +8,7 @@
 - `train`: the loop (DataLoader + collate, augmentation, forward, `SetCriterion` over all layers, backward,
   gradient clipping, step). Resumable exactly: the sample order is a function of ``(seed, epoch)``, the
   augmentation of ``(seed, step)``, and the global torch RNG (dropout) is saved in the checkpoint.
-- `predict`, `ground_truth`, `evaluate_model`: nuScenes result dicts and the metric of `detr3d.eval`,
+- `predict`, `ground_truth`, `evaluate_model`: nuScenes result dicts and the metric of `detr3d.evaluation.metric`,
   per decoder layer (DETR3D Table 2) and on the camera-overlap subset (DETR3D Table 4) on request.
 """
 
@@ -30,12 +30,12 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from detr3d import distributed
 from detr3d.boxes import POST_CENTER_RANGE, boxes_to_result_dicts, decode_predictions
-from detr3d.data.synthetic import collate
-from detr3d.data.transforms import TrainAugmentation
-from detr3d.eval import evaluate, evaluate_subset
-from detr3d.loss import SetCriterion
+from detr3d.datasets.sample import collate
+from detr3d.datasets.transforms import TrainAugmentation
+from detr3d.evaluation.metric import evaluate, evaluate_subset
+from detr3d.models.loss import SetCriterion
+from detr3d.training import distributed
 
 __all__ = [
     "CheckpointError",
@@ -155,7 +155,7 @@ class TrainConfig:
 
 @dataclass
 class ModelConfig:
-    """Arguments of `detr3d.model.build_detr3d`, plus ``norm_eval`` of the backbone's BatchNorms.
+    """Arguments of `detr3d.models.detector.build_detr3d`, plus ``norm_eval`` of the backbone's BatchNorms.
 
     The defaults are the paper's R50 setup (pretrained-weight style: frozen stem + layer1, frozen BN).
     `ModelConfig.cpu_demo` is the configuration that learns from scratch on two CPU cores.
@@ -171,9 +171,9 @@ class ModelConfig:
     norm_eval: bool = True
     style: str = "pytorch"
     reference_init: str = "paper"
-    dense_head: bool = False  # the auxiliary image-space loss of detr3d.dense_head (not in the paper)
+    dense_head: bool = False  # the auxiliary image-space loss of detr3d.models.dense_head (not in the paper)
     dropout: float = 0.1  # of the decoder layers (attention, cross-attention output, FFN)
-    # extra queries from the dense head's heatmap peaks (detr3d.proposals; not in the paper)
+    # extra queries from the dense head's heatmap peaks (detr3d.models.proposals; not in the paper)
     proposal_queries: int = 0
     # yaw and velocity regressed relative to the viewing ray (Detr3DHead; not in the paper)
     ray_relative_heading: bool = False
@@ -205,7 +205,7 @@ class ModelConfig:
         range (``reference_init="uniform"``), and the auxiliary centre-heatmap loss (``dense_head``: it
         stands in for the FCOS3D-pretrained backbone the paper starts from; 8 minutes of training reach
         mAP 0.012 / NDS 0.105 with it against 0.0008 / 0.043 without), and 100 more queries per sample
-        from its heatmap peaks (``proposal_queries``, detr3d.proposals: 8 minutes reach mAP 0.12 / NDS 0.17
+        from its heatmap peaks (``proposal_queries``, detr3d.models.proposals: 8 minutes reach mAP 0.12 / NDS 0.17
         with them against 0.019 / 0.100 without). The paper's decoder, only smaller, plus those two
         additions; chosen by short measured runs (bfloat16, 320x192 images, 60 val samples)."""
         values: dict[str, Any] = dict(
@@ -240,7 +240,7 @@ def _from_dict(cls: type, values: Mapping[str, Any]) -> Any:
 
 def build_model(config: ModelConfig | Mapping[str, Any]) -> nn.Module:
     """The `Detr3D` of a `ModelConfig` (or its dict), in train mode."""
-    from detr3d.model import build_detr3d  # late import: the model is only needed here
+    from detr3d.models.detector import build_detr3d  # late import: the model is only needed here
 
     cfg = config if isinstance(config, ModelConfig) else ModelConfig.from_dict(config)
     kwargs = asdict(cfg)
@@ -543,7 +543,7 @@ def train(
     schedule ends when the budget does even if the machine is slower or faster than a probe said; the
     checkpoint stores the refitted schedule.
 
-    Under `torchrun` (a process group initialised, see detr3d.distributed) every rank calls this with the
+    Under `torchrun` (a process group initialised, see detr3d.training.distributed) every rank calls this with the
     same arguments: the model is wrapped in DistributedDataParallel, ``cfg.batch_size`` is per rank, the
     loss normaliser is reduced over ranks, stops are agreed on by all ranks and only rank 0 writes files.
 
@@ -822,8 +822,8 @@ def _dense_loss(
     depth_support: float = 1.0,
     depth_loss_weight: float = 1.0,
 ) -> torch.Tensor:
-    """The auxiliary centre-heatmap loss of a batch (detr3d.dense_head)."""
-    from detr3d.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
+    """The auxiliary centre-heatmap loss of a batch (detr3d.models.dense_head)."""
+    from detr3d.models.dense_head import centre_heatmap_loss, centre_heatmap_targets  # with the model: late
 
     heatmap, depth, depth_weight, heading = centre_heatmap_targets(
         batch["gt_boxes"],
@@ -990,7 +990,7 @@ def predict(
     """``{sample_token: [result dict]}`` of the last decoder layer (NMS-free decode, top ``max_num``).
 
     ``frame="lidar"``: boxes in the LIDAR_TOP frame, with ``ego_translation`` (the ego origin in that frame)
-    for `detr3d.eval.evaluate`; ``frame="global"``: converted with meta ``ego2global @ lidar2ego`` for
+    for `detr3d.evaluation.metric.evaluate`; ``frame="global"``: converted with meta ``ego2global @ lidar2ego`` for
     nuScenes submission files (no ``ego_translation`` unless asked: the devkit computes its own).
     """
     _check_frame(frame)
@@ -1074,7 +1074,7 @@ def evaluate_model(
     progress: bool = False,
     eval_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The nuScenes metric (`detr3d.eval.evaluate`, lidar frame) of the last decoder layer on ``dataset``.
+    """The nuScenes metric (`detr3d.evaluation.metric.evaluate`, lidar frame) of the last decoder layer on ``dataset``.
 
     One inference pass; the ground truth comes from the same samples. Extra keys:
     ``per_layer`` (when asked): a list of metric dicts, one per decoder layer (DETR3D Table 2);

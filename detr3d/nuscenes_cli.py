@@ -1,9 +1,9 @@
 """``detr3d`` subcommands for real nuScenes data and the original checkpoints.
 
 - ``prepare-synthetic-nuscenes --root DIR``: export the embedded dataset as a nuScenes root
-  (`detr3d.data.synthetic.export_nuscenes`);
+  (`detr3d.datasets.synthetic.export_nuscenes`);
 - ``nuscenes-eval --root DIR --version V --split S --results FILE``: the official devkit evaluation of a
-  submission file (`detr3d.nuscenes_eval.run_official_eval`);
+  submission file (`detr3d.evaluation.devkit.run_official_eval`);
 - ``convert-checkpoint IN OUT``: a published DETR3D checkpoint -> a detr3d checkpoint that ``evaluate`` /
   ``predict --checkpoint OUT`` load (`detr3d.convert.convert_checkpoint`).
 
@@ -22,8 +22,8 @@ from typing import Any
 import torch
 
 from detr3d.convert import BOX_CONVENTIONS, ConversionError, convert_checkpoint
-from detr3d.data.nuscenes import build_nuscenes_dataset
-from detr3d.nuscenes_eval import run_official_eval, summary_to_result, write_submission
+from detr3d.datasets.nuscenes import build_nuscenes_dataset
+from detr3d.evaluation.devkit import run_official_eval, summary_to_result, write_submission
 
 __all__ = [
     "COMMANDS",
@@ -96,7 +96,7 @@ def add_subcommands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_prepare_synthetic_nuscenes(args: argparse.Namespace) -> int:
-    from detr3d.data.export import export_nuscenes
+    from detr3d.datasets.export import export_nuscenes
 
     try:
         root = export_nuscenes(
@@ -117,7 +117,7 @@ def cmd_prepare_synthetic_nuscenes(args: argparse.Namespace) -> int:
 
 
 def cmd_nuscenes_eval(args: argparse.Namespace) -> int:
-    from detr3d.eval import format_table
+    from detr3d.evaluation.metric import format_table
 
     out_dir = (
         Path(args.out_dir) if args.out_dir else Path(args.results).parent / f"nuscenes_eval_{args.split}"

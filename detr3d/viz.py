@@ -146,7 +146,7 @@ def _clipped_segments(proj: np.ndarray, pairs: Sequence[tuple[int, int]]) -> lis
 def _raw_sample(dataset: Any, index: int) -> tuple[dict[str, Any], torch.Tensor]:
     """(the sample with ``images_uint8``, the normalised padded model input (N, 3, H, W))."""
     if hasattr(dataset, "render_sample"):  # SyntheticNuScenes
-        from detr3d.data.synthetic import normalize_images
+        from detr3d.datasets.sample import normalize_images
 
         raw = dataset.render_sample(index)
         return raw, normalize_images(raw["images_uint8"], raw["image_size"])
@@ -164,7 +164,7 @@ def _metres(points: torch.Tensor, pc_range: Sequence[float]) -> np.ndarray:
 
 @torch.no_grad()
 def run_sample(model: torch.nn.Module, dataset: Any, index: int, max_num: int = 300) -> dict[str, Any]:
-    """One forward pass (eval mode) of ``model`` (a `detr3d.model.Detr3D`) on ``dataset[index]``.
+    """One forward pass (eval mode) of ``model`` (a `detr3d.models.detector.Detr3D`) on ``dataset[index]``.
 
     Returns the view dict the plots take: ``images`` (N, h, w, 3) uint8 RGB before padding, ``image_size``
     (h, w) of those, ``lidar2img`` (N, 4, 4), ``cam_names``, ``sample_token``, ``gt_boxes`` (G, 9),

@@ -1,6 +1,6 @@
 """Problem builders for the detr3d_ops tests: camera rigs, feature pyramids, points and feats layouts.
 
-Independent of ``detr3d.data.rig`` on purpose: the nuScenes rig is rebuilt here from the calibration JSON
+Independent of ``detr3d.datasets.rig`` on purpose: the nuScenes rig is rebuilt here from the calibration JSON
 (lidar2img = K4 @ inv(cam2lidar), cam2lidar = inv(lidar2ego) @ cam2ego), so the op tests do not share a bug
 with the package's loader. Everything is deterministic given a seed.
 """

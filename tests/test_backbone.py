@@ -6,7 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from detr3d.backbone import FrozenBatchNorm2d, ResNet, normalization
+from detr3d.datasets.sample import NORMALIZATIONS, resolve_normalization
+from detr3d.models.backbone import FrozenBatchNorm2d, ResNet
 
 # torchvision.models.resnet as documented: (block, blocks per stage) and published parameter counts (with fc).
 TV_ARCH = {
@@ -228,9 +229,9 @@ def test_weight_init_is_kaiming_fan_out():
 
 
 def test_normalization_conventions():
-    mean, std, to_bgr = normalization("caffe")
+    mean, std, to_bgr = NORMALIZATIONS["caffe"]
     assert (mean, std, to_bgr) == ((103.530, 116.280, 123.675), (1.0, 1.0, 1.0), True)
-    mean, std, to_bgr = normalization("pytorch")
+    mean, std, to_bgr = NORMALIZATIONS["pytorch"]
     torch.testing.assert_close(torch.tensor(mean), torch.tensor([0.485, 0.456, 0.406]) * 255)
     torch.testing.assert_close(torch.tensor(std), torch.tensor([0.229, 0.224, 0.225]) * 255)
     assert to_bgr is False
@@ -250,5 +251,5 @@ def test_normalization_conventions():
 def test_bad_arguments(kwargs, argument):
     with pytest.raises(ValueError, match=argument):
         meta_resnet(**kwargs)
-    with pytest.raises(ValueError, match="style"):
-        normalization("bgr")
+    with pytest.raises(ValueError, match="normalization"):
+        resolve_normalization("bgr")

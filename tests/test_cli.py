@@ -12,7 +12,7 @@ from training_checks import read_log  # tests/ is on sys.path
 
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.cli import main
-from detr3d.data.synthetic import SyntheticNuScenes
+from detr3d.datasets.synthetic import SyntheticNuScenes
 
 TINY = ["--image-scale", "0.04", "--layers", "2", "--queries", "20", "--depth", "18", "--embed-dims", "32"]
 COMMON = ["--threads", "1"]

@@ -19,7 +19,7 @@ from detr3d.config import (
     save_config,
     shipped_configs,
 )
-from detr3d.data.rig import padded_size, scaled_image_size
+from detr3d.datasets.rig import padded_size, scaled_image_size
 from detr3d.engine import ModelConfig, TrainConfig
 
 TINY_SET = [

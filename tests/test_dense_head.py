@@ -10,9 +10,9 @@ import torch
 from pinhole_camera import FEATURE, FOCAL, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 from training_checks import read_log  # tests/ is on sys.path
 
-from detr3d import dense_head
-from detr3d.dense_head import CentreHeatmapHead, centre_heatmap_loss, centre_heatmap_targets
 from detr3d.engine import ModelConfig, TrainConfig, build_model, train
+from detr3d.models import dense_head
+from detr3d.models.dense_head import CentreHeatmapHead, centre_heatmap_loss, centre_heatmap_targets
 
 
 def _box(x: float, y: float, z: float, size: float = 2.0) -> list[float]:
@@ -168,7 +168,8 @@ def test_head_starts_at_the_focal_prior_and_20_m():
 
 
 def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path, monkeypatch):
-    from detr3d.data.synthetic import SyntheticNuScenes, collate
+    from detr3d.datasets.sample import collate
+    from detr3d.datasets.synthetic import SyntheticNuScenes
 
     assert ModelConfig().dense_head is False and ModelConfig.cpu_demo().dense_head is True
     torch.manual_seed(0)

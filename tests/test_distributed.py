@@ -14,9 +14,9 @@ import pytest
 import torch
 from training_checks import assert_same_moments, assert_same_training, read_log  # tests/ is on sys.path
 
-from detr3d import distributed
-from detr3d.data.synthetic import SyntheticNuScenes
+from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.engine import _SampleStream
+from detr3d.training import distributed
 
 TINY = ["--image-scale", "0.04", "--layers", "2", "--queries", "30", "--depth", "18", "--embed-dims", "32"]
 NUM_SAMPLES = 3  # the first step's two samples have 20 and 19 boxes: a per-rank normaliser would show

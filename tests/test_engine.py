@@ -13,9 +13,9 @@ from torch import nn
 from training_checks import assert_same_moments, assert_same_training  # tests/ is on sys.path
 
 from detr3d import engine
-from detr3d.backbone import ResNet
-from detr3d.data.synthetic import SyntheticNuScenes, collate
-from detr3d.data.transforms import GridMask, PhotoMetricDistortion, TrainAugmentation
+from detr3d.datasets.sample import collate
+from detr3d.datasets.synthetic import SyntheticNuScenes
+from detr3d.datasets.transforms import GridMask, PhotoMetricDistortion, TrainAugmentation
 from detr3d.engine import (
     ModelConfig,
     NonFiniteLossError,
@@ -31,6 +31,7 @@ from detr3d.engine import (
     save_checkpoint,
     train,
 )
+from detr3d.models.backbone import ResNet
 
 TINY = ModelConfig.cpu_demo(num_queries=20, num_layers=2, embed_dims=32)
 SCALE = 0.04  # 64 x 36 images, padded to 64 x 64

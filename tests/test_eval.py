@@ -1,4 +1,4 @@
-"""detr3d.eval against nuscenes-devkit's own DetectionEval.evaluate (accumulate, calc_ap, calc_tp, metrics)."""
+"""detr3d.evaluation.metric against nuscenes-devkit's own DetectionEval.evaluate (accumulate, calc_ap, calc_tp, metrics)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from detr3d.classes import CLASSES
-from detr3d.eval import TP_METRICS, evaluate, evaluate_subset, filter_boxes, format_table
+from detr3d.evaluation.metric import TP_METRICS, evaluate, evaluate_subset, filter_boxes, format_table
 
 nuscenes = pytest.importorskip("nuscenes")
 from nuscenes.eval.common.config import config_factory  # noqa: E402

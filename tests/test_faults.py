@@ -23,8 +23,8 @@ pytest.importorskip("nuscenes")
 pytest.importorskip("PIL")
 
 from detr3d import engine  # noqa: E402
-from detr3d.data.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes  # noqa: E402
-from detr3d.data.synthetic import export_nuscenes  # noqa: E402
+from detr3d.datasets.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes  # noqa: E402
+from detr3d.datasets.synthetic import export_nuscenes  # noqa: E402
 
 VERSION = "v1.0-mini"
 SPLIT = "all"

@@ -1,4 +1,4 @@
-"""Tests for detr3d.head: the cross-attention against a direct grid_sample computation, fused vs reference
+"""Tests for detr3d.models.head: the cross-attention against a direct grid_sample computation, fused vs reference
 sampler (outputs and gradients), the refinement rule and its detach, initialisation and argument checks."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 import detr3d_ops
 from detr3d.boxes import PC_RANGE
-from detr3d.head import DecoderLayer, Detr3DCrossAttention, Detr3DHead, inverse_sigmoid
+from detr3d.models.head import DecoderLayer, Detr3DCrossAttention, Detr3DHead, inverse_sigmoid
 
 IMAGE_SIZE = (32, 48)
 LEVEL_SHAPES = ((8, 12), (4, 6), (2, 3), (1, 2))

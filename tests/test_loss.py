@@ -1,4 +1,4 @@
-"""Tests for detr3d.loss: the focal loss, the criterion's normalisation, NaN handling and that it trains."""
+"""Tests for detr3d.models.loss: the focal loss, the criterion's normalisation, NaN handling and that it trains."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from detr3d.boxes import encode_boxes
-from detr3d.loss import SetCriterion, sigmoid_focal_loss
-from detr3d.matcher import HungarianMatcher
+from detr3d.models.loss import SetCriterion, sigmoid_focal_loss
+from detr3d.models.matcher import HungarianMatcher
 
 
 def _targets(gen: torch.Generator, sizes: list[int]) -> list[dict[str, torch.Tensor]]:

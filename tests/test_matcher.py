@@ -1,4 +1,4 @@
-"""Tests for detr3d.matcher: the cost against mmdet's formulas and the assignment against brute force."""
+"""Tests for detr3d.models.matcher: the cost against mmdet's formulas and the assignment against brute force."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from detr3d.matcher import HungarianMatcher
+from detr3d.models.matcher import HungarianMatcher
 
 
 def _case(seed: int, q: int, m: int, c: int = 10):

@@ -1,4 +1,4 @@
-"""Tests for detr3d.model: feature extraction in both layouts, the factory, training a tiny model end to end
+"""Tests for detr3d.models.detector: feature extraction in both layouts, the factory, training a tiny model end to end
 (forward, set loss, backward, the loss falls when overfitting one target) and the decoded predictions."""
 
 from __future__ import annotations
@@ -6,13 +6,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from detr3d.backbone import ResNet
 from detr3d.boxes import POST_CENTER_RANGE
-from detr3d.data.rig import camera_rig
-from detr3d.head import Detr3DHead
-from detr3d.loss import SetCriterion
-from detr3d.model import Detr3D, build_detr3d
-from detr3d.neck import FPN
+from detr3d.datasets.rig import camera_rig
+from detr3d.models.backbone import ResNet
+from detr3d.models.detector import Detr3D, build_detr3d
+from detr3d.models.head import Detr3DHead
+from detr3d.models.loss import SetCriterion
+from detr3d.models.neck import FPN
 
 IMAGE_SIZE = (64, 96)
 

@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from detr3d.backbone import ResNet
-from detr3d.neck import FPN
+from detr3d.models.backbone import ResNet
+from detr3d.models.neck import FPN
 
 
 def test_parameter_names_and_shapes_detr3d_config():

@@ -2,7 +2,7 @@
 
 export -> ``nuscenes.NuScenes`` opens it; the loader's sample contract; round trip against the synthetic
 dataset (boxes, velocities, lidar2img, images); submission writing; the official ``DetectionEval`` against
-``detr3d.eval.evaluate``; the missing-devkit message; the CLI commands.
+``detr3d.evaluation.metric.evaluate``; the missing-devkit message; the CLI commands.
 """
 
 from __future__ import annotations
@@ -17,13 +17,12 @@ import pytest
 import torch
 
 from detr3d.classes import ATTRIBUTES, CLASSES
-from detr3d.data.export import DETECTION_CATEGORY, EXPORT_INFO_FILE
-from detr3d.data.nuscenes import NuScenesDataset
-from detr3d.data.rig import CAM_NAMES
-from detr3d.data.synthetic import SyntheticNuScenes, collate, export_nuscenes, normalize_images
-from detr3d.eval import evaluate
-from detr3d.nuscenes_cli import COMMANDS, add_subcommands
-from detr3d.nuscenes_eval import (
+from detr3d.datasets.export import DETECTION_CATEGORY, EXPORT_INFO_FILE, export_nuscenes
+from detr3d.datasets.nuscenes import NuScenesDataset
+from detr3d.datasets.rig import CAM_NAMES
+from detr3d.datasets.sample import collate, normalize_images
+from detr3d.datasets.synthetic import SyntheticNuScenes
+from detr3d.evaluation.devkit import (
     SUBMISSION_META,
     detections_to_results,
     ground_truth_to_results,
@@ -32,6 +31,8 @@ from detr3d.nuscenes_eval import (
     summary_to_result,
     write_submission,
 )
+from detr3d.evaluation.metric import evaluate
+from detr3d.nuscenes_cli import COMMANDS, add_subcommands
 
 nuscenes = pytest.importorskip("nuscenes")  # in the test extra: these tests run in CI
 from nuscenes import NuScenes  # noqa: E402

@@ -1,4 +1,4 @@
-"""Queries from the centre heatmap (detr3d.proposals): peak picking, lifting a peak back to 3D (against a
+"""Queries from the centre heatmap (detr3d.models.proposals): peak picking, lifting a peak back to 3D (against a
 hand-computed pinhole camera and round trips through the heatmap targets on the real rig), and the wiring
 into the head and the model (appended queries, detached points, errors naming the argument)."""
 
@@ -11,11 +11,11 @@ import torch
 from pinhole_camera import FEATURE, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 
 from detr3d.boxes import PC_RANGE
-from detr3d.data.synthetic import SyntheticNuScenes
-from detr3d.dense_head import centre_heatmap_targets
+from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.engine import ModelConfig, build_model
-from detr3d.head import Detr3DHead
-from detr3d.proposals import dense_proposals, heatmap_peaks, lift_peaks
+from detr3d.models.dense_head import centre_heatmap_targets
+from detr3d.models.head import Detr3DHead
+from detr3d.models.proposals import dense_proposals, heatmap_peaks, lift_peaks
 
 
 def _logits(batch: int, cams: int, classes: int, size=FEATURE) -> torch.Tensor:

@@ -14,13 +14,11 @@ from scipy.spatial import Delaunay
 from scipy.spatial.transform import Rotation
 
 from detr3d.classes import ATTRIBUTES, CLASSES, attribute_from_speed
-from detr3d.data import rig as rig_mod
-from detr3d.data.synthetic import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
+from detr3d.datasets import rig as rig_mod
+from detr3d.datasets.sample import NORMALIZATIONS, collate
+from detr3d.datasets.synthetic import (
     PC_RANGE,
     SyntheticNuScenes,
-    collate,
 )
 
 CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -49,7 +47,7 @@ def rendered(index: int, split: str = "train") -> dict:
 
 
 def json_rig() -> dict:
-    text = resources.files("detr3d.data").joinpath("nuscenes_rig_n015.json").read_text()
+    text = resources.files("detr3d.datasets").joinpath("nuscenes_rig_n015.json").read_text()
     return json.loads(text)
 
 
@@ -185,8 +183,8 @@ def test_images_are_normalised_raw_pixels() -> None:
     ds = dataset()
     sample, raw = ds[3], rendered(3)["images_uint8"]
     assert raw.dtype == np.uint8 and raw.shape == (6, 126, 224, 3)
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    mean = torch.tensor(NORMALIZATIONS["pytorch"].mean).view(1, 3, 1, 1)
+    std = torch.tensor(NORMALIZATIONS["pytorch"].std).view(1, 3, 1, 1)
     back = sample["images"][:, :, :126] * std + mean
     np.testing.assert_allclose(back.permute(0, 2, 3, 1).numpy(), raw, atol=1e-3)
     assert raw.std() > 20  # not a flat picture

@@ -16,7 +16,7 @@ import torch
 from training_checks import read_log  # tests/ is on sys.path
 
 import detr3d_ops
-from detr3d.data.synthetic import SyntheticNuScenes
+from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.engine import ModelConfig, TrainConfig, build_model, lr_at, train
 
 TINY = ModelConfig.cpu_demo(num_queries=20, num_layers=2, embed_dims=32)

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from detr3d.cli import main
-from detr3d.data.rig import camera_rig
-from detr3d.data.synthetic import SyntheticNuScenes
+from detr3d.datasets.rig import camera_rig
+from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.engine import ModelConfig, build_model
 from detr3d.viz import plot_bev, plot_cameras, project_corners, run_sample, visualize
 

@@ -8,7 +8,7 @@ already say "a car, about this far". Trained from random weights, DETR3D's only 
 the set loss through a few hundred sampled points per image, and it barely moves it in the minutes a CPU
 demo has. This head gives every feature pixel that signal (what FCOS3D pre-training gives), on the finest
 FPN level only. It is off in the paper configurations (``dense_weight=0``). At inference it is used only
-when the model takes proposal queries (detr3d.proposals: its peaks seed extra decoder queries); otherwise
+when the model takes proposal queries (detr3d.models.proposals: its peaks seed extra decoder queries); otherwise
 `Detr3D` runs it only in training mode.
 """
 
@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from detr3d.boxes import box_corners
-from detr3d.head import CLS_PRIOR_PROB
+from detr3d.models.head import CLS_PRIOR_PROB
 
 __all__ = ["CentreHeatmapHead", "centre_heatmap_loss", "centre_heatmap_targets"]
 
@@ -84,7 +84,7 @@ def centre_heatmap_targets(
     origin, zero where ``depth_weight`` is.
 
     A support below 1 (``TrainConfig.dense_depth_support``) also trains the depth around each centre: a
-    proposal (detr3d.proposals) reads the depth at its heatmap peak, often a neighbour of the centre pixel.
+    proposal (detr3d.models.proposals) reads the depth at its heatmap peak, often a neighbour of the centre pixel.
     The default (1: the centre pixels only) is what the demo was measured with; 0.5 removed a +0.5 m
     depth bias at 15-30 m in a 20-minute run but gained nothing beyond the noise between runs.
     """

@@ -1,6 +1,6 @@
 """Write the embedded synthetic scenes as a dataset in the exact nuScenes schema (``export_nuscenes``).
 
-Why: the nuScenes code path (``detr3d.data.nuscenes``, the submission writer, the official ``DetectionEval``)
+Why: the nuScenes code path (``detr3d.datasets.nuscenes``, the submission writer, the official ``DetectionEval``)
 must be exercised without downloading nuScenes. The export is a real nuScenes root that
 ``nuscenes.NuScenes(version, dataroot)`` opens:
 
@@ -41,7 +41,7 @@ import numpy as np
 
 from detr3d.boxes import matrix_to_quaternion, yaw_to_quaternion
 from detr3d.classes import ATTRIBUTES, CLASSES
-from detr3d.data.rig import CAM_NAMES, load_rig
+from detr3d.datasets.rig import CAM_NAMES, load_rig
 
 __all__ = [
     "ATTRIBUTE_DESCRIPTIONS",
@@ -284,7 +284,7 @@ def export_nuscenes(
     ``progress`` (e.g. ``print``) gets one line per scene. Needs Pillow and nuscenes-devkit (the extra).
     """
     image_module = _require("PIL.Image")
-    from detr3d.data.synthetic import SyntheticNuScenes
+    from detr3d.datasets.synthetic import SyntheticNuScenes
 
     if not isinstance(version, str) or not version or os.sep in version or version.startswith("."):
         raise ValueError(f"version: expected a folder name such as 'v1.0-mini', got {version!r}")

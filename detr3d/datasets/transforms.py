@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from detr3d.data.synthetic import IMAGENET_MEAN, IMAGENET_STD
+from detr3d.datasets.sample import NORMALIZATIONS
 
 __all__ = ["GridMask", "PhotoMetricDistortion", "TrainAugmentation"]
 
@@ -169,8 +169,8 @@ class PhotoMetricDistortion:
         saturation_range: tuple[float, float] = (0.5, 1.5),
         hue_delta: float = 18.0,
         swap_channels: bool = False,
-        mean: Sequence[float] = IMAGENET_MEAN,
-        std: Sequence[float] = IMAGENET_STD,
+        mean: Sequence[float] = NORMALIZATIONS["pytorch"].mean,
+        std: Sequence[float] = NORMALIZATIONS["pytorch"].std,
     ) -> None:
         self.brightness_delta = float(brightness_delta)
         self.contrast_range = tuple(float(v) for v in contrast_range)

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["FrozenBatchNorm2d", "ResNet", "normalization"]
+__all__ = ["FrozenBatchNorm2d", "ResNet"]
 
 #: depth -> (block kind, blocks per stage), as in the ResNet paper / torchvision.
 _ARCH: dict[int, tuple[str, tuple[int, int, int, int]]] = {
@@ -152,7 +152,7 @@ class ResNet(nn.Module):
         norm_eval: with norm="batch", keep every BatchNorm in eval mode during training (running stats and
             batch statistics untouched); its affine parameters still train unless frozen by ``frozen_stages``.
         style: "pytorch" or "caffe" stride placement in Bottleneck (no effect on BasicBlock); pair it with
-            the input convention from :func:`normalization`.
+            the input convention of `detr3d.datasets.sample.NORMALIZATIONS`.
     """
 
     def __init__(
@@ -253,19 +253,3 @@ class ResNet(nn.Module):
             if i in self.out_indices:
                 outs.append(x)
         return outs
-
-
-def normalization(style: str) -> tuple[tuple[float, float, float], tuple[float, float, float], bool]:
-    """Input convention ``(mean, std, to_bgr)`` for weights trained with ``style``; images 0-255 RGB in.
-
-    Apply as: flip RGB -> BGR if ``to_bgr``, then ``(img - mean) / std`` per channel, mean/std given in the
-    network's channel order.
-    - "caffe" (MSRA / Detectron2 weights, DETR3D R101): BGR, mean (103.530, 116.280, 123.675), std 1.
-    - "pytorch" (torchvision weights): RGB, ImageNet mean (123.675, 116.28, 103.53), std (58.395, 57.12,
-      57.375), i.e. (0.485, 0.456, 0.406) / (0.229, 0.224, 0.225) scaled to 0-255.
-    """
-    if style == "caffe":
-        return (103.530, 116.280, 123.675), (1.0, 1.0, 1.0), True
-    if style == "pytorch":
-        return (123.675, 116.28, 103.53), (58.395, 57.12, 57.375), False
-    raise ValueError(f"style: expected one of {_STYLES}, got {style!r}")

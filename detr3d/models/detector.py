@@ -11,12 +11,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from detr3d.backbone import ResNet
 from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
-from detr3d.dense_head import CentreHeatmapHead
-from detr3d.head import Detr3DHead, Sampler
-from detr3d.neck import FPN
-from detr3d.proposals import dense_proposals, peak_candidates
+from detr3d.models.backbone import ResNet
+from detr3d.models.dense_head import CentreHeatmapHead
+from detr3d.models.head import Detr3DHead, Sampler
+from detr3d.models.neck import FPN
+from detr3d.models.proposals import dense_proposals, peak_candidates
 
 __all__ = ["Detr3D", "build_detr3d"]
 
@@ -32,9 +32,9 @@ class Detr3D(nn.Module):
             head at the paper's feature sizes is faster too (the op's NCHW backward is several times slower
             than its channels-last one). Only tiny images (64x96) favour NCHW (~10%). Hence the default;
             the flag can be flipped at any time (it converts the conv weights).
-        dense_head: optional auxiliary `CentreHeatmapHead` (not in the paper; see detr3d.dense_head). It runs
+        dense_head: optional auxiliary `CentreHeatmapHead` (not in the paper; see detr3d.models.dense_head). It runs
             in training mode (its logits are returned as ``dense_logits`` in the last layer's dict) and, when
-            the head takes proposals (``head.num_proposals > 0``, detr3d.proposals), in every mode: its
+            the head takes proposals (``head.num_proposals > 0``, detr3d.models.proposals), in every mode: its
             heatmap peaks become the head's extra queries.
     """
 
@@ -170,7 +170,7 @@ def build_detr3d(
     """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
     ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
     the auxiliary `CentreHeatmapHead` on the stride-8 level (its loss in training; not in the paper);
-    ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.proposals;
+    ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.models.proposals;
     needs ``dense_head``; not in the paper); ``ray_relative_heading`` regresses yaw and velocity relative to
     the viewing ray (`Detr3DHead`; not in the paper); ``dense_heading`` adds the ray-relative heading to the
     dense head's targets and, with proposals, its value at each peak to that query's yaw (not in the

@@ -55,7 +55,8 @@ import torch
 
 from detr3d.boxes import PC_RANGE, box_corners, quaternion_to_matrix, result_dict_to_box
 from detr3d.classes import ATTRIBUTES, CLASSES
-from detr3d.data.rig import CAM_NAMES, scaled_image_size
+from detr3d.datasets.rig import CAM_NAMES, scaled_image_size
+from detr3d.datasets.sample import normalize_images, resolve_normalization
 
 __all__ = [
     "INSTALL_HINT",
@@ -64,7 +65,6 @@ __all__ = [
     "build_nuscenes_dataset",
     "open_nuscenes",
     "require_devkit",
-    "resolve_normalization",
     "split_scenes",
 ]
 
@@ -172,28 +172,6 @@ def split_scenes(nusc: Any, split: str | Sequence[str]) -> list[dict[str, Any]]:
     return [rec for rec in nusc.scene if rec["name"] in wanted]
 
 
-def resolve_normalization(
-    normalization: str | tuple[Sequence[float], Sequence[float], bool],
-) -> tuple[np.ndarray, np.ndarray, bool]:
-    """(mean (3,), std (3,) float32 in the network's channel order, to_bgr) of a normalisation spec."""
-    from detr3d.backbone import normalization as style_normalization
-
-    if isinstance(normalization, str):
-        mean, std, to_bgr = style_normalization(normalization)
-    else:
-        try:
-            mean, std, to_bgr = normalization
-        except (TypeError, ValueError) as err:
-            raise ValueError(
-                f"normalization: expected 'pytorch', 'caffe' or (mean, std, to_bgr), got {normalization!r}"
-            ) from err
-    mean = np.asarray(mean, dtype=np.float32)
-    std = np.asarray(std, dtype=np.float32)
-    if mean.shape != (3,) or std.shape != (3,) or not np.all(std > 0) or not np.all(np.isfinite(mean)):
-        raise ValueError(f"normalization: expected 3 means and 3 positive stds, got {normalization!r}")
-    return mean, std, bool(to_bgr)
-
-
 def _transform(record: dict[str, Any]) -> np.ndarray:
     """4x4 float64 of a calibrated_sensor / ego_pose record (rotation w, x, y, z; translation)."""
     mat = np.eye(4)
@@ -253,7 +231,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         self.image_scale = None if image_scale is None else float(image_scale)
         self._target_size = None if image_scale is None else scaled_image_size(float(image_scale))
         self.normalization = normalization if isinstance(normalization, str) else "custom"
-        self.mean, self.std, self.to_bgr = resolve_normalization(normalization)
+        self.normalization = resolve_normalization(normalization)
         self.pad_divisor = pad_divisor
         self.keep_empty_boxes = bool(keep_empty_boxes)
         self.pc_range = None if pc_range is None else tuple(float(v) for v in pc_range)
@@ -491,12 +469,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         return out
 
     def normalize(self, raw: np.ndarray, padded: tuple[int, int]) -> torch.Tensor:
-        """uint8 RGB (N, h, w, 3) -> float32 (N, 3, H, W) normalised, zero-padded at the bottom/right."""
-        n, h, w, _ = raw.shape
-        pixels = raw[..., ::-1] if self.to_bgr else raw
-        out = np.zeros((n, 3, padded[0], padded[1]), dtype=np.float32)
-        out[:, :, :h, :w] = ((pixels.astype(np.float32) - self.mean) / self.std).transpose(0, 3, 1, 2)
-        return torch.from_numpy(out)
+        """uint8 RGB (N, h, w, 3) -> float32 (N, 3, H, W) in this dataset's normalisation, zero-padded."""
+        return normalize_images(raw, padded, self.normalization)
 
     def raw_sample(self, index: int) -> dict[str, Any]:
         """`annotations` plus ``images_uint8`` (N, h, w, 3) RGB before normalisation and padding.

@@ -39,17 +39,14 @@ import numpy as np
 import torch
 
 from detr3d.classes import ATTRIBUTES, CLASSES, attribute_from_speed
-from detr3d.data.rig import CAM_NAMES, CameraRig, camera_rig
+from detr3d.datasets.rig import CAM_NAMES, CameraRig, camera_rig
+from detr3d.datasets.sample import normalize_images
 
 __all__ = [
     "DEFAULT_NUM_SAMPLES",
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
     "PC_RANGE",
     "SPLITS",
     "SyntheticNuScenes",
-    "collate",
-    "normalize_images",
 ]
 
 #: Split name -> code mixed into every seed; train and val therefore draw disjoint random streams.
@@ -64,8 +61,6 @@ PC_RANGE: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 MIN_OBJECTS, MAX_OBJECTS = 10, 30  # boxes per sample inside PC_RANGE
 
 #: ImageNet statistics of RGB values in 0-255 ("pytorch" style normalisation).
-IMAGENET_MEAN: tuple[float, float, float] = (123.675, 116.28, 103.53)
-IMAGENET_STD: tuple[float, float, float] = (58.395, 57.12, 57.375)
 
 _EGO_MIDDLE_X = 1.4  # ego-frame x of the ego car's middle (the ego origin is the rear axle)
 _EGO_RADIUS = 2.6
@@ -741,16 +736,6 @@ def _frame_boxes(
     return {"centre_ego": centre_ego, "yaw_ego": yaw_ego, "boxes": boxes}
 
 
-def normalize_images(raw: np.ndarray, padded: tuple[int, int]) -> torch.Tensor:
-    """uint8 RGB (N, h, w, 3) -> float32 (N, 3, H, W): ImageNet-normalised, zero-padded bottom/right."""
-    n, h, w, _ = raw.shape
-    mean = np.asarray(IMAGENET_MEAN, dtype=np.float32)
-    std = np.asarray(IMAGENET_STD, dtype=np.float32)
-    out = np.zeros((n, 3, padded[0], padded[1]), dtype=np.float32)
-    out[:, :, :h, :w] = ((raw.astype(np.float32) - mean) / std).transpose(0, 3, 1, 2)
-    return torch.from_numpy(out)
-
-
 class _IndexOutOfRange(ValueError, IndexError):
     """Raised for a bad index: a ValueError per the dataset contract, an IndexError so iteration stops."""
 
@@ -921,24 +906,3 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
             "gt_attributes": rendered["gt_attributes"],
             "meta": rendered["meta"],
         }
-
-
-def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Batch samples: ``images`` (B, N, 3, H, W), ``lidar2img`` (B, N, 4, 4); gt as lists; ``meta`` a list."""
-    if not samples:
-        raise ValueError("samples: expected at least one sample")
-    sizes = {tuple(s["image_size"]) for s in samples}
-    if len(sizes) != 1:
-        raise ValueError(f"samples: images of different sizes {sorted(sizes)} cannot be stacked")
-    return {
-        "images": torch.stack([s["images"] for s in samples]),
-        "image_size": sizes.pop(),
-        "lidar2img": torch.stack([s["lidar2img"] for s in samples]),
-        "gt_boxes": [s["gt_boxes"] for s in samples],
-        "gt_labels": [s["gt_labels"] for s in samples],
-        "gt_attributes": [s["gt_attributes"] for s in samples],
-        "meta": [s["meta"] for s in samples],
-    }
-
-
-from detr3d.data.export import export_nuscenes  # noqa: E402, F401 - the nuScenes-schema export (export.py)

@@ -34,7 +34,7 @@ RIG_FILE = "nuscenes_rig_n015.json"
 
 @lru_cache(maxsize=1)
 def _rig_text() -> str:
-    return resources.files("detr3d.data").joinpath(RIG_FILE).read_text(encoding="utf-8")
+    return resources.files("detr3d.datasets").joinpath(RIG_FILE).read_text(encoding="utf-8")
 
 
 def load_rig() -> dict[str, Any]:

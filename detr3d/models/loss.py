@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from detr3d.boxes import BOX_DIM, CODE_DIM, encode_boxes
-from detr3d.matcher import HungarianMatcher
+from detr3d.models.matcher import HungarianMatcher
 
 
 def sigmoid_focal_loss(

@@ -303,7 +303,9 @@ class Detr3DHead(nn.Module):
                 f"ray_relative_heading: needs code_size >= 8 (sin, cos of yaw), got {code_size!r}"
             )
         self.ray_relative_heading = ray_relative_heading
-        if num_proposals:  # queries given per sample (detr3d.proposals): content from the class, position
+        if (
+            num_proposals
+        ):  # queries given per sample (detr3d.models.proposals): content from the class, position
             # from the point, encoded as the cross-attention encodes reference points
             self.proposal_content = nn.Embedding(num_classes, embed_dims)
             self.proposal_position = nn.Sequential(

@@ -13,10 +13,10 @@
   ``config_factory("detection_cvpr_2019")`` on a root + version + split (the devkit's eval_set names:
   mini_train, mini_val, train, val, test) and a results file; writes ``metrics_summary.json`` (and
   ``metrics_details.json``) to ``out_dir`` and returns the summary dict; `summary_to_result` turns it into
-  the layout of `detr3d.eval.evaluate` (for `detr3d.eval.format_table`).
+  the layout of `detr3d.evaluation.metric.evaluate` (for `detr3d.evaluation.metric.format_table`).
 - `official_inputs`: the ground truth and the predictions exactly as DetectionEval loads and filters them
   (global frame, ``ego_translation`` = the LIDAR_TOP ego position, ``num_pts`` = lidar + radar points,
-  bicycles / motorcycles inside a ``static_object.bicycle_rack`` removed), so ``detr3d.eval.evaluate`` on
+  bicycles / motorcycles inside a ``static_object.bicycle_rack`` removed), so ``detr3d.evaluation.metric.evaluate`` on
   them reproduces DetectionEval without its NuScenes-bound loader.
 """
 
@@ -33,7 +33,7 @@ import numpy as np
 
 from detr3d.boxes import boxes_to_result_dicts
 from detr3d.classes import ATTRIBUTES, CLASSES
-from detr3d.data.nuscenes import open_nuscenes, require_devkit, split_scenes
+from detr3d.datasets.nuscenes import open_nuscenes, require_devkit, split_scenes
 
 __all__ = [
     "MAX_BOXES_PER_SAMPLE",
@@ -95,16 +95,16 @@ def ground_truth_to_results(
 ) -> list[dict[str, Any]]:
     """The loader's LIDAR_TOP ground truth of one sample -> nuScenes box dicts as the devkit stores them.
 
-    The exact inverse of `detr3d.data.nuscenes` for upright global boxes: centre by ``lidar2global``, the
-    rotation the yaw quaternion of the horizontal heading (`detr3d.data.export.upright_global_yaw`), the
+    The exact inverse of `detr3d.datasets.nuscenes` for upright global boxes: centre by ``lidar2global``, the
+    rotation the yaw quaternion of the horizontal heading (`detr3d.datasets.export.upright_global_yaw`), the
     velocity the horizontal global vector with the lidar-frame (vx, vy) (`upright_global_xy`; NaN stays
     NaN). (`detections_to_results` instead rotates the box with the full lidar2global rotation, mmdet3d's
     convention for predictions; with the ~1.4 degree tilt of LIDAR_TOP the two differ at second order.)
     Adds ``sample_token``, ``num_pts`` (from meta, when present) and ``ego_translation`` (the LIDAR_TOP ego
-    position, `detr3d.eval`'s meaning) when asked.
+    position, `detr3d.evaluation.metric`'s meaning) when asked.
     """
     from detr3d.boxes import yaw_to_quaternion
-    from detr3d.data.export import upright_global_xy, upright_global_yaw
+    from detr3d.datasets.export import upright_global_xy, upright_global_yaw
 
     b = np.asarray(boxes.detach().cpu() if hasattr(boxes, "detach") else boxes, dtype=np.float64).reshape(
         -1, 9
@@ -240,7 +240,7 @@ def run_official_eval(
     written to ``out_dir/metrics_summary.json``): mean_ap, nd_score, tp_errors, label_aps, ...
 
     ``split`` is the devkit's eval_set (mini_val, val, ...; a custom name needs ``<version>/splits.json``).
-    ``nusc``: an open NuScenes to reuse (default: `detr3d.data.nuscenes.open_nuscenes`).
+    ``nusc``: an open NuScenes to reuse (default: `detr3d.datasets.nuscenes.open_nuscenes`).
     """
     require_devkit()
     from nuscenes.eval.common.config import config_factory
@@ -275,7 +275,7 @@ def run_official_eval(
 
 
 def summary_to_result(summary: Mapping[str, Any]) -> dict[str, Any]:
-    """A devkit ``metrics_summary`` dict -> the layout of `detr3d.eval.evaluate` (mAP, NDS, mATE, ...,
+    """A devkit ``metrics_summary`` dict -> the layout of `detr3d.evaluation.metric.evaluate` (mAP, NDS, mATE, ...,
     per_class {AP, AP@0.5, ..., ATE, ...}); NaN where the devkit has NaN / null."""
 
     def num(x: Any) -> float:
@@ -322,12 +322,12 @@ def official_inputs(
     split: str | Sequence[str],
     predictions: Mapping[str, Sequence[Mapping[str, Any]]] | str | os.PathLike,
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, list[dict[str, Any]]]]:
-    """(ground truth, predictions) for `detr3d.eval.evaluate`, as DetectionEval sees them.
+    """(ground truth, predictions) for `detr3d.evaluation.metric.evaluate`, as DetectionEval sees them.
 
     Ground truth: every annotation of the split's samples with a detection class (translation, size,
     rotation, velocity = ``box_velocity[:2]``, attribute, ``num_pts`` = lidar + radar points);
     ``predictions``: a dict or a submission file. Both get ``ego_translation`` = the LIDAR_TOP ego pose
-    translation of their sample (`detr3d.eval`'s meaning: the ego position) and lose bicycles / motorcycles
+    translation of their sample (`detr3d.evaluation.metric`'s meaning: the ego position) and lose bicycles / motorcycles
     whose centre is inside a bicycle-rack annotation. Distance and point filters stay `evaluate`'s job.
     """
     require_devkit()

@@ -1,9 +1,13 @@
-"""Build of detr3d_ops._C, the fused multi-view feature-sampling operator (CPU, C++17, OpenMP).
+"""Build of detr3d_ops._C, the fused multi-view feature-sampling operator (CPU, C++20, OpenMP).
 
-Environment switches:
+Build switches (environment variables read by this file when the extension is compiled):
   DETR3D_NATIVE=1    compile for this machine's CPU (-march=native) instead of the portable default.
   DETR3D_SANITIZE=1  AddressSanitizer + UndefinedBehaviorSanitizer build (run with the ASan runtime preloaded).
   DETR3D_DEBUG=1     -O0 -g, for debuggers.
+
+Run-time switch (read by the built kernel when a process first needs it, no rebuild):
+  DETR3D_HUGE_PAGES=0  large feature gradients come from PyTorch's allocator instead of the kernel's own
+                       mapping with transparent huge pages requested (the default).
 """
 
 import glob

@@ -6,7 +6,7 @@ and reference points drawn uniformly in pc_range like DETR3D's initial queries (
 pairs visible). It prints ratios, never asserts: speed goals are read off the table.
 
     python benchmarks/bench_sampling.py              # full suite (a few minutes)
-    python benchmarks/bench_sampling.py --quick      # smoke run (< 30 s)
+    python benchmarks/bench_sampling.py --quick      # smoke run (about a minute on 2 shared cores)
     python benchmarks/bench_sampling.py --json out.json
 """
 
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--quick", action="store_true", help="a smoke run of every section (< 30 s)")
+    parser.add_argument("--quick", action="store_true", help="a smoke run of every section (about a minute)")
     parser.add_argument("--json", help="write all measurements to this file")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--memory-probe", nargs=2, help=argparse.SUPPRESS)

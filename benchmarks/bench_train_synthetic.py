@@ -21,16 +21,12 @@ from pathlib import Path
 import torch
 
 from detr3d.cli import DEMO_TRAIN, demo_image_scale, demo_precision
+from detr3d.config import PRECISIONS, ModelConfig, TrainConfig
 from detr3d.datasets.synthetic import SyntheticNuScenes
-from detr3d.engine import (
-    PRECISIONS,
-    ModelConfig,
-    TrainConfig,
-    build_model,
-    evaluate_model,
-    seconds_per_step,
-    train,
-)
+from detr3d.evaluation.inference import evaluate_model
+from detr3d.models import build_model
+from detr3d.training.budget import seconds_per_step
+from detr3d.training.loop import train
 
 
 def main() -> None:

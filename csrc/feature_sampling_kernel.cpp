@@ -165,23 +165,88 @@ Tap<T> make_tap(const Entry<T>& e, int64_t index, const Level& lv) {
   return t;
 }
 
+// pc_range's denormalisation of the points, x * span + lo per axis (none without pc_range).
 template <typename T>
-Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask,
-                           bool sort_buckets) {
-  const int64_t B = pr.B, Q = pr.Q, N = pr.N, P = pr.P, L = pr.L, G = pr.G;
-  const T* points = pr.reference_points.data_ptr<T>();
-  const T* matrices = pr.lidar2img.data_ptr<T>();
-  const T eps = static_cast<T>(pr.eps);
-  const T width = static_cast<T>(pr.image_width), height = static_cast<T>(pr.image_height);
+struct PointScale {
+  bool active = false;
   T lo[3] = {0, 0, 0}, span[3] = {1, 1, 1};
+};
+
+template <typename T>
+PointScale<T> point_scale(const SamplingProblem& pr) {
+  PointScale<T> s;
   if (pr.pc_range) {
+    s.active = true;
     for (int k = 0; k < 3; ++k) {
-      lo[k] = static_cast<T>((*pr.pc_range)[k]);
-      span[k] = static_cast<T>((*pr.pc_range)[k + 3]) - lo[k];
+      s.lo[k] = static_cast<T>((*pr.pc_range)[k]);
+      s.span[k] = static_cast<T>((*pr.pc_range)[k + 3]) - s.lo[k];
     }
   }
-  Geometry<T> geo;
-  geo.average = !pr.weights.has_value();
+  return s;
+}
+
+// The projection's scalar parameters, in the points' dtype.
+template <typename T>
+struct Camera {
+  T eps, width, height;
+};
+
+template <typename T>
+struct Projection {  // one point projected by one lidar2img matrix
+  T x, y, z;      // the metric point
+  T hx, hy, hz;   // lidar2img (x, y, z, 1), rows 0-2
+  T u, v, depth;  // pixel coordinates and (clamped) depth
+  T gx, gy;       // grid_sample coordinates
+};
+
+// All 12 entries of a matrix's rows 0-2 (the ones the projection reads) are finite.
+template <typename T>
+inline bool matrix_finite(const T* m) {
+  bool ok = true;
+  for (int k = 0; k < 12; ++k) ok = ok && std::isfinite(m[k]);
+  return ok;
+}
+
+template <typename T>
+inline Projection<T> project_point(const T* m, const T* r, const PointScale<T>& scale, const Camera<T>& cam) {
+  Projection<T> p;
+  p.x = r[0];
+  p.y = r[1];
+  p.z = r[2];
+  if (scale.active) {
+    p.x = p.x * scale.span[0] + scale.lo[0];
+    p.y = p.y * scale.span[1] + scale.lo[1];
+    p.z = p.z * scale.span[2] + scale.lo[2];
+  }
+  p.hx = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
+  p.hy = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
+  p.hz = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
+  p.depth = std::max(p.hz, cam.eps);
+  p.u = p.hx / p.depth;
+  p.v = p.hy / p.depth;
+  p.gx = (p.u / cam.width - T(0.5)) * T(2);
+  p.gy = (p.v / cam.height - T(0.5)) * T(2);
+  return p;
+}
+
+// A projection counts when everything is finite, it lies in front of the camera (depth > eps) and strictly
+// inside the image.
+template <typename T>
+inline bool projection_valid(const Projection<T>& p, bool matrix_ok, T eps) {
+  return matrix_ok && std::isfinite(p.x) && std::isfinite(p.y) && std::isfinite(p.z) && std::isfinite(p.hx) &&
+         std::isfinite(p.hy) && std::isfinite(p.hz) && p.hz > eps && p.gx > T(-1) && p.gx < T(1) &&
+         p.gy > T(-1) && p.gy < T(1);
+}
+
+// Projects every (b, q, n, p): writes the mask (when given), keeps the valid ones as entries in (b, q, n, p)
+// order and records each output row's entries and masked-average divisor.
+template <typename T>
+void project_entries(const SamplingProblem& pr, bool* mask, Geometry<T>& geo) {
+  const int64_t B = pr.B, Q = pr.Q, N = pr.N, P = pr.P, L = pr.L;
+  const T* points = pr.reference_points.data_ptr<T>();
+  const T* matrices = pr.lidar2img.data_ptr<T>();
+  const PointScale<T> scale = point_scale<T>(pr);
+  const Camera<T> cam{static_cast<T>(pr.eps), static_cast<T>(pr.image_width), static_cast<T>(pr.image_height)};
   geo.row_start.assign(B * Q + 1, 0);
   geo.row_denominator.assign(B * Q, T(1));
   for (int64_t b = 0; b < B; ++b) {
@@ -190,27 +255,12 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
       geo.row_start[row] = static_cast<int64_t>(geo.entries.size());
       for (int64_t n = 0; n < N; ++n) {
         const T* m = matrices + (b * N + n) * 16;
-        bool matrix_ok = true;
-        for (int k = 0; k < 12; ++k) matrix_ok = matrix_ok && std::isfinite(m[k]);
+        const bool matrix_ok = matrix_finite(m);
         for (int64_t p = 0; p < P; ++p) {
-          const T* r = points + (row * P + p) * 3;
-          T x = r[0], y = r[1], z = r[2];
-          if (pr.pc_range) {
-            x = x * span[0] + lo[0];
-            y = y * span[1] + lo[1];
-            z = z * span[2] + lo[2];
-          }
-          bool ok = matrix_ok && std::isfinite(x) && std::isfinite(y) && std::isfinite(z);
-          const T hx = m[0] * x + m[1] * y + m[2] * z + m[3];
-          const T hy = m[4] * x + m[5] * y + m[6] * z + m[7];
-          const T hz = m[8] * x + m[9] * y + m[10] * z + m[11];
-          ok = ok && std::isfinite(hx) && std::isfinite(hy) && std::isfinite(hz) && hz > eps;
-          const T depth = std::max(hz, eps);
-          const T u = hx / depth, v = hy / depth;
-          const T gx = (u / width - T(0.5)) * T(2), gy = (v / height - T(0.5)) * T(2);
-          ok = ok && gx > T(-1) && gx < T(1) && gy > T(-1) && gy < T(1);
+          const Projection<T> pj = project_point(m, points + (row * P + p) * 3, scale, cam);
+          const bool ok = projection_valid(pj, matrix_ok, cam.eps);
           if (mask != nullptr) mask[(row * N + n) * P + p] = ok;
-          if (ok) geo.entries.push_back({b, q, n, p, x, y, z, u, v, depth, gx, gy});
+          if (ok) geo.entries.push_back({b, q, n, p, pj.x, pj.y, pj.z, pj.u, pj.v, pj.depth, pj.gx, pj.gy});
         }
       }
       const int64_t count = static_cast<int64_t>(geo.entries.size()) - geo.row_start[row];
@@ -218,18 +268,29 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
     }
   }
   geo.row_start[B * Q] = static_cast<int64_t>(geo.entries.size());
+}
 
+// Every entry's attention weights per (level, group): the caller's weights, or 1 for the masked average.
+template <typename T>
+void attention_coefficients(const SamplingProblem& pr, Geometry<T>& geo) {
+  const int64_t Q = pr.Q, N = pr.N, P = pr.P, L = pr.L, G = pr.G;
   const int64_t E = static_cast<int64_t>(geo.entries.size());
   geo.coef.assign(E * L * G, T(1));
   const T* weights = pr.weights ? pr.weights->data_ptr<T>() : nullptr;
-  if (weights != nullptr) {
-    for (int64_t e = 0; e < E; ++e) {
-      const Entry<T>& en = geo.entries[e];
-      const T* w = weights + (((en.b * Q + en.q) * N + en.n) * P + en.p) * L * G;
-      std::copy(w, w + L * G, geo.coef.begin() + e * L * G);
-    }
+  if (weights == nullptr) return;
+  for (int64_t e = 0; e < E; ++e) {
+    const Entry<T>& en = geo.entries[e];
+    const T* w = weights + (((en.b * Q + en.q) * N + en.n) * P + en.p) * L * G;
+    std::copy(w, w + L * G, geo.coef.begin() + e * L * G);
   }
-  const int64_t buckets = B * N * L;
+}
+
+// Every entry's tap on every level, grouped into (b, n, l) buckets in entry order (a counting sort).
+template <typename T>
+void bucket_taps(const SamplingProblem& pr, const std::vector<Level>& levels, Geometry<T>& geo) {
+  const int64_t N = pr.N, L = pr.L;
+  const int64_t E = static_cast<int64_t>(geo.entries.size());
+  const int64_t buckets = pr.B * N * L;
   geo.bucket_start.assign(buckets + 1, 0);
   for (const Entry<T>& en : geo.entries) {
     for (int64_t l = 0; l < L; ++l) ++geo.bucket_start[(en.b * N + en.n) * L + l + 1];
@@ -241,7 +302,13 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
     const Entry<T>& en = geo.entries[e];
     for (int64_t l = 0; l < L; ++l) geo.taps[fill[(en.b * N + en.n) * L + l]++] = make_tap(en, e, levels[l]);
   }
-  geo.tap_of.resize(E * L);
+}
+
+// Sorts each bucket by (y0, x0, entry) when asked, and records where every (entry, level) tap ended up.
+template <typename T>
+void order_buckets(const SamplingProblem& pr, Geometry<T>& geo, bool sort_buckets) {
+  const int64_t L = pr.L, buckets = pr.B * pr.N * L;
+  geo.tap_of.resize(geo.taps.size());
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
     auto first = geo.taps.begin() + geo.bucket_start[k], last = geo.taps.begin() + geo.bucket_start[k + 1];
@@ -252,7 +319,13 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
     });
     for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) geo.tap_of[geo.taps[i].e * L + l] = i;
   }
-  geo.tap_weights.resize(E * L * G * 4);
+}
+
+// Per tap and group, the attention coefficient times the four bilinear weights, in `taps` order.
+template <typename T>
+void weight_taps(const SamplingProblem& pr, Geometry<T>& geo) {
+  const int64_t L = pr.L, G = pr.G, buckets = pr.B * pr.N * L;
+  geo.tap_weights.resize(geo.taps.size() * G * 4);
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
     for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) {
@@ -263,6 +336,19 @@ Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& 
       }
     }
   }
+}
+
+// Everything the kernels need from the geometry, computed once per call; `mask` (B, Q, N, P) when not null.
+template <typename T>
+Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask,
+                           bool sort_buckets) {
+  Geometry<T> geo;
+  geo.average = !pr.weights.has_value();
+  project_entries(pr, mask, geo);
+  attention_coefficients(pr, geo);
+  bucket_taps(pr, levels, geo);
+  order_buckets(pr, geo, sort_buckets);
+  weight_taps(pr, geo);
   return geo;
 }
 
@@ -602,11 +688,7 @@ void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Leve
   T* d_points = req.reference_points ? out.reference_points.data_ptr<T>() : nullptr;
   T* d_matrices = req.lidar2img ? out.lidar2img.data_ptr<T>() : nullptr;
   T* d_weights = req.weights ? out.weights.data_ptr<T>() : nullptr;
-  T span[3] = {1, 1, 1};
-  if (pr.pc_range) {
-    for (int k = 0; k < 3; ++k)
-      span[k] = static_cast<T>((*pr.pc_range)[k + 3]) - static_cast<T>((*pr.pc_range)[k]);
-  }
+  const PointScale<T> scale = point_scale<T>(pr);
   const T width = static_cast<T>(pr.image_width), height = static_cast<T>(pr.image_height);
   for (int64_t e = 0; e < static_cast<int64_t>(geo.entries.size()); ++e) {
     const Entry<T>& en = geo.entries[e];
@@ -637,15 +719,15 @@ void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Leve
     if (d_points != nullptr) {
       const T* m = matrices + (en.b * N + en.n) * 16;
       T* dp = d_points + ((en.b * Q + en.q) * P + en.p) * 3;
-      for (int j = 0; j < 3; ++j) dp[j] += (m[j] * dhx + m[4 + j] * dhy + m[8 + j] * dhz) * span[j];
+      for (int j = 0; j < 3; ++j) dp[j] += (m[j] * dhx + m[4 + j] * dhy + m[8 + j] * dhz) * scale.span[j];
     }
   }
 }
 
 // A feature gradient shaped (and strided) like ``f``, uninitialised. Large ones are mapped directly with
 // transparent huge pages requested: the backward's cost is dominated by faulting in these fresh pages (189 MB
-// at the paper's configuration, ~46k 4 KiB faults at ~1.4 us each here); 2 MiB pages make the faults 512x
-// rarer (measured: what PyTorch's THP_MEM_ALLOC_ENABLE=1 gives every allocation, for these tensors only).
+// at the paper's configuration), and 2 MiB pages make the faults 512x rarer (what PyTorch's
+// THP_MEM_ALLOC_ENABLE=1 does for every allocation, here for these tensors only).
 // DETR3D_HUGE_PAGES=0 in the environment turns this off (PyTorch's allocator then serves them).
 bool huge_page_gradients() {
   static const bool enabled = [] {

@@ -6,8 +6,8 @@ gravity centre, l along the heading, w across it, yaw about +z from +x, velocity
 Code layout (the original DETR3D ``normalize_bbox`` order, centres in metres):
 ``(cx, cy, log w, log l, cz, log h, sin yaw, cos yaw, vx, vy)``.
 
-Quaternions are numpy arrays ``(w, x, y, z)``, the nuScenes / pyquaternion order; the helpers here let the
-runtime do without pyquaternion.
+Quaternions are numpy arrays ``(w, x, y, z)``, the nuScenes / pyquaternion order; they, the box corners and
+the other small geometry live in `detr3d.geometry`.
 """
 
 from __future__ import annotations
@@ -20,13 +20,21 @@ import numpy as np
 import torch
 
 from detr3d.classes import ATTRIBUTES, CLASSES, attribute_from_speed
+from detr3d.geometry import (
+    BOX_DIM,
+    as_array,
+    matrix_to_quaternion,
+    quaternion_multiply,
+    quaternion_to_matrix,
+    yaw_of_matrix,
+    yaw_to_quaternion,
+)
 
 #: The point-cloud range of the original configuration (x_min, y_min, z_min, x_max, y_max, z_max), metres.
 PC_RANGE: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 #: Decoded centres outside this range (inclusive bounds) are dropped, as in the original NMSFreeCoder.
 POST_CENTER_RANGE: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
 
-BOX_DIM = 9
 CODE_DIM = 10
 
 
@@ -130,89 +138,14 @@ def _decode_single(
     return {"boxes": boxes[keep], "scores": scores[keep], "labels": labels[keep].long()}
 
 
-# ---------------------------------------------------------------------------------------- quaternions
-
-
-def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` of quaternions ``(4,)`` (w, x, y, z): rotate by b, then by a."""
-    aw, ax, ay, az = np.asarray(a, dtype=np.float64)
-    bw, bx, by, bz = np.asarray(b, dtype=np.float64)
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-def yaw_to_quaternion(yaw: float) -> np.ndarray:
-    """The quaternion ``(4,)`` of a rotation by ``yaw`` radians about +z."""
-    return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
-
-
-def quaternion_to_matrix(q: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Quaternion ``(4,)`` (w, x, y, z), normalised here -> rotation matrix ``(3, 3)``."""
-    q = np.asarray(q, dtype=np.float64)
-    norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
-    if not math.isfinite(norm) or norm < 1e-12:
-        raise ValueError(f"q: expected a finite non-zero quaternion (w, x, y, z), got {q!r}")
-    w, x, y, z = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def matrix_to_quaternion(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``(3, 3)`` -> unit quaternion ``(4,)`` (w, x, y, z) with w >= 0 (Shepperd's method)."""
-    m = np.asarray(rot, dtype=np.float64)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    # Pick the largest of 4w^2, 4x^2, 4y^2, 4z^2 to divide by, which keeps the result well conditioned.
-    case = int(np.argmax([trace, m[0, 0], m[1, 1], m[2, 2]]))
-    if case == 0:
-        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
-        q = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif case == 1:
-        s = 2.0 * math.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
-        q = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif case == 2:
-        s = 2.0 * math.sqrt(max(1.0 + m[1, 1] - m[0, 0] - m[2, 2], 0.0))
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(max(1.0 + m[2, 2] - m[0, 0] - m[1, 1], 0.0))
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
-
-
-def _yaw_of_matrix(rot: np.ndarray) -> float:
-    """The heading of a rotation: the angle of its rotated +x axis in the xy plane (pyquaternion's yaw)."""
-    return math.atan2(rot[1, 0], rot[0, 0])
-
-
 # ------------------------------------------------------------------------------------ result dicts
-
-
-def _as_numpy(x: Any, name: str, dtype: type) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    try:
-        return np.asarray(x, dtype=dtype)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name}: expected an array of numbers, got {type(x).__name__}") from err
 
 
 def _rigid(transform: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
     """Split a rigid 4x4 transform into its rotation ``(3, 3)`` and translation ``(3,)``, checking it."""
     if transform is None:
         return np.eye(3), np.zeros(3)
-    t = _as_numpy(transform, name, np.float64)
+    t = as_array(transform, name, np.float64)
     if t.shape != (4, 4) or not np.isfinite(t).all():
         raise ValueError(f"{name}: expected a finite 4x4 matrix, got shape {t.shape}")
     rot = t[:3, :3]
@@ -267,11 +200,11 @@ def boxes_to_result_dicts(
     for the speed rule on the global velocity. ``sample_token`` is added to every dict when given. Velocities
     are passed through unchanged in kind (NaN stays NaN). Class-range filtering is the evaluator's job.
     """
-    b = _as_numpy(boxes, "boxes", np.float64)
+    b = as_array(boxes, "boxes", np.float64)
     if b.ndim != 2 or b.shape[1] != BOX_DIM:
         raise ValueError(f"boxes: expected (K, {BOX_DIM}), got shape {b.shape}")
-    s = _as_numpy(scores, "scores", np.float64).reshape(-1)
-    lab = _as_numpy(labels, "labels", np.int64).reshape(-1)
+    s = as_array(scores, "scores", np.float64).reshape(-1)
+    lab = as_array(labels, "labels", np.int64).reshape(-1)
     if s.shape[0] != b.shape[0] or lab.shape[0] != b.shape[0]:
         raise ValueError(
             f"scores, labels: expected {b.shape[0]} entries each, got {s.shape[0]} and {lab.shape[0]}"
@@ -312,52 +245,16 @@ def result_dict_to_box(
     for key in ("translation", "size", "rotation"):
         if key not in d:
             raise ValueError(f"d: missing key {key!r}")
-    centre = _as_numpy(d["translation"], "d['translation']", np.float64)
-    size = _as_numpy(d["size"], "d['size']", np.float64)
+    centre = as_array(d["translation"], "d['translation']", np.float64)
+    size = as_array(d["size"], "d['size']", np.float64)
     if centre.shape != (3,) or size.shape != (3,):
         raise ValueError(
             f"d: expected 3 numbers in 'translation' and 'size', got {centre.shape}, {size.shape}"
         )
-    velocity = _as_numpy(d.get("velocity", (math.nan, math.nan)), "d['velocity']", np.float64)
+    velocity = as_array(d.get("velocity", (math.nan, math.nan)), "d['velocity']", np.float64)
     if velocity.shape != (2,):
         raise ValueError(f"d: expected 2 numbers in 'velocity', got shape {velocity.shape}")
     rot, trans = _rigid(global2lidar, "global2lidar")
     box_rot = rot @ quaternion_to_matrix(d["rotation"])
     lidar_velocity = (rot @ np.array([velocity[0], velocity[1], 0.0]))[:2]
-    return np.concatenate([rot @ centre + trans, size, [_yaw_of_matrix(box_rot)], lidar_velocity])
-
-
-# ------------------------------------------------------------------------------------------- corners
-
-#: Corner signs in the box frame (x along l, y along w, z up), the nuScenes ``Box.corners`` order:
-#: 0-3 the front face (+x), 4-7 the back face; within a face: (+y,+z), (-y,+z), (-y,-z), (+y,-z).
-_CORNER_SIGNS = (
-    (1, 1, 1),
-    (1, -1, 1),
-    (1, -1, -1),
-    (1, 1, -1),
-    (-1, 1, 1),
-    (-1, -1, 1),
-    (-1, -1, -1),
-    (-1, 1, -1),
-)
-
-
-def box_corners(boxes: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
-    """Boxes ``(K, 9)`` -> corners ``(K, 8, 3)`` in the boxes' frame; numpy in, numpy out.
-
-    Corner order (nuScenes ``Box.corners``): 0-3 the front face (the heading side, +l/2), 4-7 the back face;
-    each face goes (left, top), (right, top), (right, bottom), (left, bottom), left = +w/2 seen from the box.
-    """
-    as_numpy = not isinstance(boxes, torch.Tensor)
-    b = torch.as_tensor(_as_numpy(boxes, "boxes", np.float64)) if as_numpy else boxes
-    if b.dim() != 2 or b.shape[1] != BOX_DIM:
-        raise ValueError(f"boxes: expected (K, {BOX_DIM}), got shape {tuple(b.shape)}")
-    signs = b.new_tensor(_CORNER_SIGNS)  # (8, 3)
-    half = torch.stack((b[:, 4], b[:, 3], b[:, 5]), dim=-1) / 2  # (K, 3): l, w, h halves along x, y, z
-    local = signs[None] * half[:, None]  # (K, 8, 3)
-    cos, sin = b[:, 6].cos()[:, None], b[:, 6].sin()[:, None]
-    x = local[..., 0] * cos - local[..., 1] * sin
-    y = local[..., 0] * sin + local[..., 1] * cos
-    corners = torch.stack((x, y, local[..., 2]), dim=-1) + b[:, None, :3]
-    return corners.numpy() if as_numpy else corners
+    return np.concatenate([rot @ centre + trans, size, [yaw_of_matrix(box_rot)], lidar_velocity])

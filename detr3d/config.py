@@ -1,17 +1,16 @@
-"""One run configuration: model, data, optimiser/schedule and run settings, as JSON files.
+"""The run configuration, the only place settings are defined and validated: model, data, optimiser and
+schedule, and run settings, read from and written to JSON.
 
-`Config` composes `detr3d.engine.ModelConfig` (section ``model``) and `detr3d.engine.TrainConfig`
-(section ``train``: optimiser and schedule) with `DataConfig` (``data``) and `RunConfig` (``run``).
-The shipped files live in ``detr3d/configs/`` (`shipped_configs`): ``detr3d_r101_nuscenes``,
-``detr3d_r50_nuscenes`` (the paper's settings) and ``demo`` (the CPU demo of ``detr3d train``).
-
+- `ModelConfig` (section ``model``), `DataConfig` (``data``), `TrainConfig` (``train``), `RunConfig`
+  (``run``), composed by `Config`. Each dataclass checks its own values (`__post_init__`), so a config is
+  valid however it was made; checkpoints store the sections as dicts and rebuild them here.
+- The shipped files live in ``detr3d/configs/`` (`shipped_configs`): ``demo`` (the CPU demo: the only
+  definition of ``detr3d demo``), ``detr3d_r50_nuscenes`` and ``detr3d_r101_nuscenes`` (the paper's).
 - `load_config(path_or_name, overrides)`: a JSON file (or a shipped name) plus ``SECTION.KEY=VALUE``
   overrides (`parse_override`: the value is a JSON literal, else a string). Keys a file leaves out keep the
-  dataclass defaults.
-- Unknown keys and wrong types are a ``ValueError`` naming the dotted key and the expected type.
-- `Config.to_dict` / `config_from_dict` round-trip; `save_config` writes the JSON ``detr3d train`` leaves
-  next to its checkpoint (``config.json``).
-- `build_dataset`: the training dataset of a `DataConfig`.
+  dataclass defaults. Unknown keys and wrong types are a ``ValueError`` naming the dotted key.
+- `Config.to_dict` / `config_from_dict` round-trip; `save_config` writes the ``config.json`` every training
+  run leaves next to its checkpoint.
 """
 
 from __future__ import annotations
@@ -28,28 +27,175 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from detr3d.engine import ModelConfig, TrainConfig
+from detr3d.io import write_json
 
 __all__ = [
     "CONFIG_NAME",
     "Config",
     "DataConfig",
+    "ModelConfig",
     "RunConfig",
+    "TrainConfig",
     "apply_overrides",
-    "build_dataset",
     "config_from_dict",
     "config_path",
     "load_config",
     "parse_override",
     "save_config",
+    "section_from_dict",
     "shipped_configs",
 ]
 
 #: The file ``detr3d train`` writes into the run directory, next to last.pth.
 CONFIG_NAME = "config.json"
 
-_DATASETS = ("synthetic", "nuscenes")
-_NORMALIZATIONS = ("pytorch", "caffe")
+DATASETS = ("synthetic", "nuscenes")
+NORMALIZATIONS = ("pytorch", "caffe")
+REFERENCE_INITS = ("paper", "uniform")
+PRECISIONS = ("float32", "bfloat16")
+DEPTHS = (18, 34, 50, 101)
+NORMS = ("frozen", "batch")
+STYLES = ("pytorch", "caffe")
+
+
+def _check(ok: bool, name: str, expected: str, value: Any) -> None:
+    if not ok:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+@dataclass
+class ModelConfig:
+    """The network (`detr3d.models.build_model`). The defaults are the paper's R50 setup (pretrained-weight
+    style: frozen stem + layer1, frozen BatchNorm, 900 queries, 6 layers, 256 channels).
+
+    ``depth`` ResNet depth; ``frozen_stages`` stages with frozen weights (-1: none); ``norm`` "frozen" or
+    "batch" BatchNorm, ``norm_eval`` keeps BatchNorm statistics fixed in training; ``style`` where the
+    bottleneck strides ("pytorch" in the 3x3, "caffe" in the 1x1); ``reference_init`` the query priors'
+    init ("paper" or "uniform" over the BEV range); ``dropout`` of the decoder layers. Not in the paper,
+    off by default: ``dense_head`` the auxiliary centre-heatmap head (`detr3d.models.dense_head`) and
+    ``num_proposals`` extra queries per sample from its heatmap peaks (`detr3d.models.proposals`).
+    """
+
+    depth: int = 50
+    num_queries: int = 900
+    num_layers: int = 6
+    embed_dims: int = 256
+    frozen_stages: int = 1
+    norm: str = "frozen"
+    norm_eval: bool = True
+    style: str = "pytorch"
+    reference_init: str = "paper"
+    dropout: float = 0.1
+    dense_head: bool = False
+    num_proposals: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.depth in DEPTHS, "depth", f"one of {DEPTHS}", self.depth)
+        for name in ("num_queries", "num_layers", "embed_dims"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value >= 1, name, "a positive int", value)
+        _check(self.embed_dims % 8 == 0, "embed_dims", "a multiple of 8 (8 attention heads)", self.embed_dims)
+        _check(
+            _is_int(self.frozen_stages) and -1 <= self.frozen_stages <= 4,
+            "frozen_stages",
+            "an int in -1 .. 4",
+            self.frozen_stages,
+        )
+        _check(self.norm in NORMS, "norm", f"one of {NORMS}", self.norm)
+        _check(self.style in STYLES, "style", f"one of {STYLES}", self.style)
+        _check(
+            self.reference_init in REFERENCE_INITS,
+            "reference_init",
+            f"one of {REFERENCE_INITS}",
+            self.reference_init,
+        )
+        _check(
+            _is_number(self.dropout) and 0.0 <= self.dropout < 1.0,
+            "dropout",
+            "a number in [0, 1)",
+            self.dropout,
+        )
+        _check(
+            _is_int(self.num_proposals) and self.num_proposals >= 0,
+            "num_proposals",
+            "a non-negative int",
+            self.num_proposals,
+        )
+        if self.num_proposals and not self.dense_head:
+            raise ValueError("num_proposals: needs dense_head=true (the proposals are its heatmap peaks)")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (defaults: the original DETR3D config, except the step counts and batch size).
+
+    AdamW at ``lr`` (the backbone at ``lr * backbone_lr_mult``), ``weight_decay``, gradient clipping at
+    ``grad_clip``; ``total_steps`` the schedule length (the cosine to ``min_lr_ratio`` ends there, training
+    stops there); ``warmup_steps`` linear warm-up from ``warmup_ratio * lr``; ``batch_size`` per process;
+    ``seed`` of the sample order, augmentation and init; ``log_every`` / ``checkpoint_every`` steps between
+    log.jsonl lines / last.pth writes; ``photometric`` and ``grid_mask`` the augmentation; ``progress`` the
+    progress bar; ``dense_weight`` the dense head's loss against the set loss and ``dense_depth_weight``
+    its depth L1 against its heatmap focal loss (models with a dense head); ``precision`` "bfloat16" runs
+    the forward under CPU autocast (convolutions and linears in bfloat16; the sampling op, losses,
+    parameters and optimiser state in float32); ``tensorboard`` also writes the log's scalars to
+    ``OUT/tensorboard`` (needs the tensorboard package).
+    """
+
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    backbone_lr_mult: float = 0.1
+    grad_clip: float = 35.0
+    warmup_steps: int = 500
+    warmup_ratio: float = 1.0 / 3.0
+    total_steps: int = 10_000
+    min_lr_ratio: float = 1e-3
+    batch_size: int = 1
+    num_workers: int = 0
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    photometric: bool = True
+    grid_mask: bool = True
+    progress: bool = True
+    dense_weight: float = 1.0
+    dense_depth_weight: float = 5.0
+    precision: str = "float32"
+    tensorboard: bool = False
+
+    def __post_init__(self) -> None:
+        _check(self.precision in PRECISIONS, "precision", f"one of {PRECISIONS}", self.precision)
+        for name in ("lr", "grad_clip"):
+            value = getattr(self, name)
+            _check(_is_number(value) and value > 0, name, "a positive number", value)
+        for name in ("total_steps", "batch_size", "log_every", "checkpoint_every"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value > 0, name, "a positive int", value)
+        for name in ("warmup_steps", "num_workers", "seed"):
+            value = getattr(self, name)
+            _check(_is_int(value) and value >= 0, name, "a non-negative int", value)
+        for name in ("weight_decay", "backbone_lr_mult", "dense_weight", "dense_depth_weight"):
+            value = getattr(self, name)
+            _check(_is_number(value) and value >= 0, name, "a non-negative number", value)
+        _check(
+            _is_number(self.warmup_ratio) and 0.0 < self.warmup_ratio <= 1.0,
+            "warmup_ratio",
+            "a number in (0, 1]",
+            self.warmup_ratio,
+        )
+        _check(
+            _is_number(self.min_lr_ratio) and 0.0 <= self.min_lr_ratio <= 1.0,
+            "min_lr_ratio",
+            "a number in [0, 1]",
+            self.min_lr_ratio,
+        )
 
 
 @dataclass
@@ -57,41 +203,52 @@ class DataConfig:
     """The training data.
 
     ``dataset`` "synthetic" (the embedded dataset) or "nuscenes" (``root`` / ``version`` tables);
-    ``split`` None: "train" (synthetic) or "mini_train" (nuScenes); ``image_scale`` of 1600x900 (None:
-    the stored nuScenes size; the synthetic dataset then uses 0.14); ``num_samples`` of the synthetic split
-    (None: all); ``normalization`` of nuScenes images (None: pytorch; caffe for caffe-style backbones).
+    ``split`` the training split (None: "train" (synthetic) or "mini_train" (nuScenes)) and ``val_split``
+    the one ``detr3d demo`` evaluates on (None: "val" or "mini_val"); ``image_scale`` of 1600x900 (None:
+    the stored nuScenes size; the synthetic dataset then uses 0.14); ``num_samples`` / ``val_samples`` of
+    the synthetic splits (None: all); ``normalization`` of nuScenes images (None: pytorch; caffe for
+    caffe-style backbones); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
+    undecodable ones (counted, with a warning) instead of stopping with an error.
     """
 
     dataset: str = "synthetic"
     root: str | None = None
     version: str = "v1.0-mini"
     split: str | None = None
+    val_split: str | None = None
     image_scale: float | None = 0.14
     num_samples: int | None = None
+    val_samples: int | None = None
     normalization: str | None = None
+    skip_bad_samples: bool = False
 
     def __post_init__(self) -> None:
-        if self.dataset not in _DATASETS:
-            raise ValueError(f"dataset: expected one of {_DATASETS}, got {self.dataset!r}")
+        _check(self.dataset in DATASETS, "dataset", f"one of {DATASETS}", self.dataset)
         if self.image_scale is not None and not (math.isfinite(self.image_scale) and self.image_scale > 0):
             raise ValueError(f"image_scale: expected a positive number or null, got {self.image_scale!r}")
-        if self.num_samples is not None and self.num_samples < 1:
-            raise ValueError(f"num_samples: expected a positive int or null, got {self.num_samples!r}")
-        if self.normalization is not None and self.normalization not in _NORMALIZATIONS:
-            raise ValueError(
-                f"normalization: expected one of {_NORMALIZATIONS} or null, got {self.normalization!r}"
-            )
+        for name in ("num_samples", "val_samples"):
+            value = getattr(self, name)
+            _check(value is None or (_is_int(value) and value >= 1), name, "a positive int or null", value)
+        _check(
+            self.normalization is None or self.normalization in NORMALIZATIONS,
+            "normalization",
+            f"one of {NORMALIZATIONS} or null",
+            self.normalization,
+        )
 
 
 @dataclass
 class RunConfig:
     """Where and how long: ``out`` the run directory; ``epochs`` when set fixes the schedule length,
     ``train.total_steps = ceil(epochs * len(train set) / batch_size)``; ``time_budget_s`` stops (and saves)
-    early; ``threads`` torch threads (0: the idle cores)."""
+    when training has taken that long; ``fit_schedule_to_budget`` (with a budget) sets
+    ``train.total_steps`` from the measured step time, before and while training, so that the warm-up +
+    cosine schedule ends with the budget; ``threads`` torch threads (0: the idle cores)."""
 
     out: str = "runs/train"
     epochs: float | None = None
     time_budget_s: float | None = None
+    fit_schedule_to_budget: bool = False
     threads: int = 0
 
     def __post_init__(self) -> None:
@@ -99,8 +256,11 @@ class RunConfig:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number or null, got {value!r}")
-        if self.threads < 0:
-            raise ValueError(f"threads: expected a non-negative int, got {self.threads!r}")
+        _check(_is_int(self.threads) and self.threads >= 0, "threads", "a non-negative int", self.threads)
+        if self.fit_schedule_to_budget and self.time_budget_s is None:
+            raise ValueError("fit_schedule_to_budget: needs time_budget_s")
+        if self.fit_schedule_to_budget and self.epochs is not None:
+            raise ValueError("fit_schedule_to_budget: give epochs or a fitted schedule, not both")
 
 
 @dataclass
@@ -170,7 +330,8 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
     raise ValueError(f"{key}: expected {_type_name(hint)}, got {value!r} ({type(value).__name__})")
 
 
-def _section(name: str, cls: type, values: Any) -> Any:
+def section_from_dict(cls: type, values: Any, name: str) -> Any:
+    """One section dataclass (e.g. `ModelConfig`) from its dict, validated; errors name ``name.KEY``."""
     if not isinstance(values, Mapping):
         raise ValueError(f"{name}: expected an object of {cls.__name__} keys, got {values!r}")
     hints = _hints(cls)
@@ -194,7 +355,7 @@ def config_from_dict(values: Mapping[str, Any]) -> Config:
     kwargs: dict[str, Any] = {}
     for key, value in values.items():
         if key in _SECTIONS:
-            kwargs[key] = _section(key, _SECTIONS[key], value)
+            kwargs[key] = section_from_dict(_SECTIONS[key], value, key)
         elif key in _TOP_LEVEL:
             kwargs[key] = _coerce(key, value, _TOP_LEVEL[key])
         else:
@@ -279,34 +440,4 @@ def load_config(name_or_path: str | os.PathLike, overrides: Iterable[str] = ()) 
 
 def save_config(config: Config, path: str | os.PathLike) -> Path:
     """Write ``config`` as indented JSON (atomically); `load_config` reads it back unchanged."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(config.to_dict(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-    return path
-
-
-# ---------------------------------------------------------------------------------------------- data
-
-
-def build_dataset(data: DataConfig, seed: int = 0, split: str | None = None) -> Any:
-    """The dataset of ``data`` (``split`` overrides ``data.split``); the synthetic one is seeded by ``seed``."""
-    split = split or data.split
-    if data.dataset == "nuscenes":
-        if not data.root:
-            raise ValueError("data.root: required with data.dataset = 'nuscenes'")
-        from detr3d.datasets.nuscenes import build_nuscenes_dataset
-
-        return build_nuscenes_dataset(
-            data.root,
-            data.version,
-            split or "mini_train",
-            image_scale=data.image_scale,
-            normalization=data.normalization or "pytorch",
-        )
-    from detr3d.datasets.synthetic import SyntheticNuScenes
-
-    return SyntheticNuScenes(
-        split or "train", num_samples=data.num_samples, image_scale=data.image_scale or 0.14, seed=seed
-    )
+    return write_json(path, config.to_dict(), indent=2)

@@ -65,6 +65,8 @@ from typing import Any
 import torch
 
 from detr3d.classes import CLASSES
+from detr3d.config import ModelConfig
+from detr3d.models.detector import build_model
 
 __all__ = [
     "BOX_CONVENTIONS",
@@ -157,7 +159,7 @@ class ConversionReport:
 
     ``mapped`` source -> target key; ``not_mapped`` source keys deliberately left out (DCN offsets) with the
     reason; ``ignored`` non-network source keys; ``class_order`` the source label order; ``box_convention``;
-    ``model_config`` the `detr3d.engine.ModelConfig` values inferred from the shapes; ``equivalent`` whether
+    ``model_config`` the `detr3d.config.ModelConfig` values inferred from the shapes; ``equivalent`` whether
     the converted network computes what the source did (False when DCN offsets were dropped).
     """
 
@@ -275,28 +277,25 @@ def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[
         "num_queries": int(query.shape[0]),
         "num_layers": layers,
         "embed_dims": embed,
-        "num_points": int(attn_w.shape[0]) // (num_cams * num_levels),
         "frozen_stages": 1,
         "norm": "frozen",
         "norm_eval": True,
         "style": style,
     }
-    if config["num_points"] != 1:
-        raise ConversionError(
-            f"cross-attention: {config['num_points']} points per query; the original uses 1"
-        )
+    num_points = int(attn_w.shape[0]) // (num_cams * num_levels)
+    if num_points != 1:
+        raise ConversionError(f"cross-attention: {num_points} points per query; the original uses 1")
     if int(ffn.shape[0]) != 512:
-        raise ConversionError(f"ffn: hidden width {int(ffn.shape[0])}; build_detr3d uses 512")
+        raise ConversionError(f"ffn: hidden width {int(ffn.shape[0])}; the decoder uses 512")
     return config
 
 
 @lru_cache(maxsize=8)
 def _reference_shapes(config_items: tuple[tuple[str, Any], ...]) -> dict[str, tuple[int, ...]]:
     """Key -> shape of ``build_model(config)``'s state dict, built on the meta device (no memory)."""
-    from detr3d.engine import build_model
-
     with torch.device("meta"):
-        return {k: tuple(v.shape) for k, v in build_model(dict(config_items)).state_dict().items()}
+        model = build_model(ModelConfig(**dict(config_items)))
+        return {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
 def _check_against_model(state: dict[str, torch.Tensor], config: dict[str, Any]) -> None:

@@ -27,8 +27,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from detr3d.boxes import BOX_DIM, POST_CENTER_RANGE, box_corners, decode_predictions, range_to_metres
+from detr3d.boxes import BOX_DIM, POST_CENTER_RANGE, decode_predictions, range_to_metres
 from detr3d.classes import CLASSES
+from detr3d.datasets.sample import normalize_images
+from detr3d.geometry import box_corners
 
 __all__ = [
     "CAMERA_LAYOUT",
@@ -60,7 +62,7 @@ CAMERA_LAYOUT: tuple[tuple[str, ...], ...] = (
     ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"),
 )
 
-#: Box edges as corner index pairs (the `detr3d.boxes.box_corners` order: 0-3 front face, 4-7 back face).
+#: Box edges as corner index pairs (the `detr3d.geometry.box_corners` order: 0-3 front face, 4-7 back face).
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
 _FRONT_DIAGONALS = ((0, 2), (1, 3))
 _NEAR = 0.1  # metres: edges are clipped at this camera depth before the perspective division
@@ -146,8 +148,6 @@ def _clipped_segments(proj: np.ndarray, pairs: Sequence[tuple[int, int]]) -> lis
 def _raw_sample(dataset: Any, index: int) -> tuple[dict[str, Any], torch.Tensor]:
     """(the sample with ``images_uint8``, the normalised padded model input (N, 3, H, W))."""
     if hasattr(dataset, "render_sample"):  # SyntheticNuScenes
-        from detr3d.datasets.sample import normalize_images
-
         raw = dataset.render_sample(index)
         return raw, normalize_images(raw["images_uint8"], raw["image_size"])
     if hasattr(dataset, "raw_sample"):  # NuScenesDataset

@@ -59,13 +59,4 @@ def feature_sampling(
         return reference._sample(args)
     if shared is not None:
         return shared.sample(args)
-    return torch.ops.detr3d_ops.feature_sampling(
-        list(args.feats),
-        args.reference_points,
-        args.lidar2img,
-        args.image_height,
-        args.image_width,
-        list(args.pc_range) if args.pc_range is not None else None,
-        args.weights,
-        args.eps,
-    )
+    return torch.ops.detr3d_ops.feature_sampling(*args.op_args())

@@ -10,8 +10,39 @@ import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
+
+
+class OpArgs(NamedTuple):
+    """The arguments of ``torch.ops.detr3d_ops.feature_sampling`` in its schema's order; the backward and
+    accumulate_grad ops take the same ones after their leading tensors."""
+
+    feats: list[torch.Tensor] | None
+    reference_points: torch.Tensor | None
+    lidar2img: torch.Tensor | None
+    image_height: float
+    image_width: float
+    pc_range: list[float] | None
+    weights: torch.Tensor | None
+    eps: float
+
+    def scalars(self) -> OpArgs:
+        """The same without the tensors (set to None): what autograd keeps next to the saved tensors."""
+        return self._replace(feats=None, reference_points=None, lidar2img=None, weights=None)
+
+    def with_tensors(
+        self,
+        feats: Sequence[torch.Tensor],
+        reference_points: torch.Tensor,
+        lidar2img: torch.Tensor,
+        weights: torch.Tensor | None,
+    ) -> OpArgs:
+        """These scalars with the given tensors."""
+        return self._replace(
+            feats=list(feats), reference_points=reference_points, lidar2img=lidar2img, weights=weights
+        )
 
 
 @dataclass(frozen=True)
@@ -26,7 +57,19 @@ class SamplingArgs:
     pc_range: tuple[float, ...] | None
     weights: torch.Tensor | None
     eps: float
-    grouped_weights: bool  # the caller passed weights with a G axis
+
+    def op_args(self, feats: Sequence[torch.Tensor] | None = None) -> OpArgs:
+        """The op's arguments for these inputs; `feats` replaces the levels when given."""
+        return OpArgs(
+            feats=list(self.feats if feats is None else feats),
+            reference_points=self.reference_points,
+            lidar2img=self.lidar2img,
+            image_height=self.image_height,
+            image_width=self.image_width,
+            pc_range=list(self.pc_range) if self.pc_range is not None else None,
+            weights=self.weights,
+            eps=self.eps,
+        )
 
 
 def _finite(value: float) -> bool:
@@ -171,14 +214,11 @@ def normalize(
         raise ValueError(
             f"reference_points: expected shape (B, Q, 3) or (B, Q, P, 3), got {tuple(reference_points.shape)}"
         )
-    grouped = False
     if weights is not None:
         w = _tensor("weights", weights)
         if w.dim() == 5:
             weights = w.unsqueeze(-1)
-        elif w.dim() == 6:
-            grouped = True
-        else:
+        elif w.dim() != 6:
             raise ValueError(
                 f"weights: expected None, (B, Q, N, P, L) or (B, Q, N, P, L, G), got shape {tuple(w.shape)}"
             )
@@ -193,7 +233,6 @@ def normalize(
         pc_range=_pc_range(pc_range),
         weights=weights,
         eps=_positive_finite("eps", eps),
-        grouped_weights=grouped,
     )
 
 

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import torch
 
-from detr3d_ops._validation import SamplingArgs, autocast_to_float32, check_tensors
+from detr3d_ops._validation import OpArgs, SamplingArgs, autocast_to_float32, check_tensors
 
 
 class SharedFeatures:
@@ -46,43 +46,17 @@ class SharedFeatures:
     def sample(self, args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
         """One sampling call on normalised arguments (their `feats` are ignored: these levels are used)."""
         check_tensors(self.feats, args.reference_points, args.lidar2img, args.weights)
-        params = (
-            args.image_height,
-            args.image_width,
-            list(args.pc_range) if args.pc_range is not None else None,
-            args.eps,
-        )
+        op_args = args.op_args(feats=self.feats)
         if self._token is None:  # no feature gradients wanted: the plain op (points/weights keep theirs)
-            return torch.ops.detr3d_ops.feature_sampling(
-                list(self.feats),
-                args.reference_points,
-                args.lidar2img,
-                params[0],
-                params[1],
-                params[2],
-                args.weights,
-                params[3],
-            )
+            return torch.ops.detr3d_ops.feature_sampling(*op_args)
         return _SharedSample.apply(
-            self, self._token, args.reference_points, args.lidar2img, args.weights, params
+            self, self._token, op_args.reference_points, op_args.lidar2img, op_args.weights, op_args.scalars()
         )
 
-    def _accumulate(self, grad_out: torch.Tensor, points, lidar2img, weights, params) -> None:
+    def _accumulate(self, grad_out: torch.Tensor, args: OpArgs) -> None:
         if self._grads is None:
             self._grads = [torch.zeros_like(f) for f in self.feats]
-        image_height, image_width, pc_range, eps = params
-        torch.ops.detr3d_ops.feature_sampling_accumulate_grad(
-            self._grads,
-            grad_out,
-            list(self.feats),
-            points,
-            lidar2img,
-            image_height,
-            image_width,
-            pc_range,
-            weights,
-            eps,
-        )
+        torch.ops.detr3d_ops.feature_sampling_accumulate_grad(self._grads, grad_out, *args)
 
 
 def _is_dense(t: torch.Tensor) -> bool:
@@ -113,12 +87,10 @@ class _Gather(torch.autograd.Function):
 
 class _SharedSample(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, shared, token, points, lidar2img, weights, params):
-        image_height, image_width, pc_range, eps = params
-        out, mask = torch.ops.detr3d_ops.feature_sampling(
-            list(shared.feats), points, lidar2img, image_height, image_width, pc_range, weights, eps
-        )
-        ctx.shared, ctx.params, ctx.has_weights = shared, params, weights is not None
+    def forward(ctx, shared, token, points, lidar2img, weights, scalars: OpArgs):
+        args = scalars.with_tensors(shared.feats, points, lidar2img, weights)
+        out, mask = torch.ops.detr3d_ops.feature_sampling(*args)
+        ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
         ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()))
         ctx.mark_non_differentiable(mask)
         return out, mask
@@ -127,26 +99,15 @@ class _SharedSample(torch.autograd.Function):
     def backward(ctx, grad_out, _grad_mask):
         points, lidar2img, *rest = ctx.saved_tensors
         weights = rest[0] if ctx.has_weights else None
-        image_height, image_width, pc_range, eps = ctx.params
+        args = ctx.scalars.with_tensors(ctx.shared.feats, points, lidar2img, weights)
         grad_out = grad_out.contiguous()
         needs = ctx.needs_input_grad
         want = [False, needs[2], needs[3], needs[4] and weights is not None]
         grads = [None, None, None]
         if any(want):
-            _, gp, gm, gw = torch.ops.detr3d_ops.feature_sampling_backward(
-                grad_out,
-                list(ctx.shared.feats),
-                points,
-                lidar2img,
-                image_height,
-                image_width,
-                pc_range,
-                weights,
-                eps,
-                want,
-            )
+            _, gp, gm, gw = torch.ops.detr3d_ops.feature_sampling_backward(grad_out, *args, want)
             grads = [gp if want[1] else None, gm if want[2] else None, gw if want[3] else None]
         if needs[1]:
-            ctx.shared._accumulate(grad_out, points, lidar2img, weights, ctx.params)
+            ctx.shared._accumulate(grad_out, args)
         token_grad = grad_out.new_zeros(()) if needs[1] else None
         return None, token_grad, *grads, None

@@ -1,4 +1,4 @@
-"""Tests for detr3d.boxes: the code, the NMS-free decoder, result dicts, quaternions and corners."""
+"""Tests for detr3d.boxes: the code, the NMS-free decoder and result dicts (geometry: tests/test_geometry.py)."""
 
 from __future__ import annotations
 
@@ -10,18 +10,14 @@ import torch
 
 from detr3d.boxes import (
     POST_CENTER_RANGE,
-    box_corners,
     boxes_to_result_dicts,
     decode_code,
     decode_predictions,
     encode_boxes,
-    matrix_to_quaternion,
-    quaternion_multiply,
-    quaternion_to_matrix,
     result_dict_to_box,
-    yaw_to_quaternion,
 )
 from detr3d.classes import ATTRIBUTES, CLASSES
+from detr3d.geometry import quaternion_to_matrix, yaw_to_quaternion
 
 
 def _random_boxes(gen: torch.Generator, k: int) -> torch.Tensor:
@@ -133,35 +129,6 @@ def test_decode_predictions_validates():
         decode_predictions(torch.zeros(1, 3, 10), torch.zeros(1, 3, 10), post_center_range=(1, 2))
 
 
-# ------------------------------------------------------------------------------------ quaternions
-
-
-def test_quaternion_matrix_round_trip():
-    rng = np.random.default_rng(2)
-    for _ in range(50):
-        rot = _random_rotation(rng)
-        q = matrix_to_quaternion(rot)
-        assert abs(np.linalg.norm(q) - 1) < 1e-12 and q[0] >= 0
-        np.testing.assert_allclose(quaternion_to_matrix(q), rot, atol=1e-12)
-    # the near-180-degree cases that break the trace-only formula
-    for axis in np.eye(3):
-        rot = quaternion_to_matrix(np.concatenate([[0.0], axis]))
-        np.testing.assert_allclose(quaternion_to_matrix(matrix_to_quaternion(rot)), rot, atol=1e-12)
-
-
-def test_quaternion_multiply_composes_rotations():
-    rng = np.random.default_rng(3)
-    a, b = rng.normal(size=4), rng.normal(size=4)
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    np.testing.assert_allclose(
-        quaternion_to_matrix(quaternion_multiply(a, b)),
-        quaternion_to_matrix(a) @ quaternion_to_matrix(b),
-        atol=1e-12,
-    )
-    rz = quaternion_to_matrix(yaw_to_quaternion(0.7))
-    np.testing.assert_allclose(rz[:2, :2], [[math.cos(0.7), -math.sin(0.7)], [math.sin(0.7), math.cos(0.7)]])
-
-
 # ------------------------------------------------------------------------------------ result dicts
 
 
@@ -246,41 +213,3 @@ def test_result_dicts_validate():
         boxes_to_result_dicts(np.ones((2, 7)), ones, np.zeros(2, int))
     with pytest.raises(ValueError, match="rotation"):
         result_dict_to_box({"translation": [0, 0, 0], "size": [1, 1, 1]})
-
-
-# ------------------------------------------------------------------------------------------ corners
-
-
-def test_corners_hand_computed():
-    # l = 4 along the heading, w = 2 across, h = 1; heading +y (yaw 90 degrees), centre (10, 20, 1)
-    box = np.array([[10.0, 20.0, 1.0, 2.0, 4.0, 1.0, math.pi / 2, 0.0, 0.0]])
-    expected = np.array(
-        [
-            [9.0, 22.0, 1.5],  # front (+y), left (-x), top
-            [11.0, 22.0, 1.5],  # front, right, top
-            [11.0, 22.0, 0.5],  # front, right, bottom
-            [9.0, 22.0, 0.5],  # front, left, bottom
-            [9.0, 18.0, 1.5],  # back ...
-            [11.0, 18.0, 1.5],
-            [11.0, 18.0, 0.5],
-            [9.0, 18.0, 0.5],
-        ]
-    )
-    corners = box_corners(box)
-    assert isinstance(corners, np.ndarray) and corners.shape == (1, 8, 3)
-    np.testing.assert_allclose(corners[0], expected, atol=1e-12)
-    torch_corners = box_corners(torch.tensor(box))
-    assert isinstance(torch_corners, torch.Tensor)
-    np.testing.assert_allclose(torch_corners.numpy(), corners)
-
-
-def test_corners_centre_and_extent():
-    boxes = _random_boxes(torch.Generator().manual_seed(6), 5)
-    corners = box_corners(boxes)
-    assert torch.allclose(corners.mean(dim=1), boxes[:, :3])
-    # edge 0-4 runs along the heading with length l; 0-1 across with length w; 0-3 vertical with length h
-    assert torch.allclose((corners[:, 0] - corners[:, 4]).norm(dim=-1), boxes[:, 4])
-    assert torch.allclose((corners[:, 0] - corners[:, 1]).norm(dim=-1), boxes[:, 3])
-    assert torch.allclose((corners[:, 0] - corners[:, 3]).norm(dim=-1), boxes[:, 5])
-    heading = torch.stack([boxes[:, 6].cos(), boxes[:, 6].sin()], dim=-1)
-    assert torch.allclose(((corners[:, 0] - corners[:, 4])[:, :2] * heading).sum(-1), boxes[:, 4])

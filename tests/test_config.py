@@ -3,24 +3,29 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import pytest
 import torch
+from demo_config import demo_model  # tests/ is on sys.path
 
 from detr3d.cli import main
 from detr3d.config import (
     CONFIG_NAME,
     Config,
+    DataConfig,
+    ModelConfig,
+    RunConfig,
+    TrainConfig,
     apply_overrides,
     config_from_dict,
+    config_path,
     load_config,
     parse_override,
     save_config,
     shipped_configs,
 )
 from detr3d.datasets.rig import padded_size, scaled_image_size
-from detr3d.engine import ModelConfig, TrainConfig
 
 TINY_SET = [
     "--set",
@@ -42,7 +47,7 @@ def _restore_threads():
 
 
 def test_round_trip_through_dict_and_file(tmp_path):
-    conf = Config(model=ModelConfig.cpu_demo(num_queries=7), train=TrainConfig(lr=1e-3, total_steps=5))
+    conf = Config(model=demo_model(num_queries=7), train=TrainConfig(lr=1e-3, total_steps=5))
     assert config_from_dict(conf.to_dict()) == conf
     assert config_from_dict(json.loads(json.dumps(conf.to_dict()))) == conf
     path = save_config(conf, tmp_path / "c.json")
@@ -150,21 +155,48 @@ def test_the_shipped_files_load():
     assert r50.train == r101.train and r50.run.epochs == 24
 
 
-def test_demo_json_is_the_cpu_demo():
-    """demo.json mirrors ModelConfig.cpu_demo and the `detr3d train` defaults: update it with them."""
+def test_demo_json_spells_out_every_setting():
+    """The demo is defined by its file alone: no setting is left to a dataclass default."""
+    values = json.loads(config_path("demo").read_text(encoding="utf-8"))
+    for section, cls in (
+        ("model", ModelConfig),
+        ("data", DataConfig),
+        ("train", TrainConfig),
+        ("run", RunConfig),
+    ):
+        assert set(values[section]) == {f.name for f in fields(cls)}, section
     demo = load_config("demo")
-    assert asdict(demo.model) == asdict(ModelConfig.cpu_demo())
-    assert (demo.data.dataset, demo.data.image_scale) == ("synthetic", 0.14)
-    assert (demo.train.total_steps, demo.train.backbone_lr_mult, demo.train.checkpoint_every) == (
-        2000,
-        1.0,
-        200,
-    )
+    assert demo.run.fit_schedule_to_budget and demo.run.time_budget_s == 1200.0
+
+
+class _Stop(Exception):
+    """Raised by the fake training run: main() lets it through."""
+
+
+def test_demo_and_plain_train_run_the_demo_config(monkeypatch):
+    import detr3d.cli as cli
+
+    seen = []
+
+    def fake_run(config, resume=False, quiet=False):
+        seen.append(config)
+        raise _Stop
+
+    monkeypatch.setattr(cli, "run_training", fake_run)
+    for argv in (["demo", "--minutes", "3", "--val-samples", "5"], ["train"], ["train", "--steps", "7"]):
+        with pytest.raises(_Stop):
+            main([*argv, "--threads", "1"])
+    demo, train, fixed = seen
+    assert demo == load_config("demo", ["run.time_budget_s=180.0", "data.val_samples=5", "run.threads=1"])
+    assert train == load_config("demo", ["run.threads=1"])
+    # A fixed length turns off the schedule fitted to the budget.
+    assert fixed.train.total_steps == 7 and not fixed.run.fit_schedule_to_budget and fixed.run.epochs is None
 
 
 def test_train_with_config_writes_the_resolved_config(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "demo", *TINY_SET, "--set", "model.depth=34", "--set", "run.epochs=1"]
+    args += ["--set", "run.fit_schedule_to_budget=false"]
     args += ["--set", "data.num_samples=2", "--depth", "18", "--out", str(out), "--quiet", "--threads", "1"]
     assert main(args) == 0
     assert "config.json" in capsys.readouterr().out

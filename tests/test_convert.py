@@ -7,7 +7,6 @@ FPN), small: ResNet-18, embed 32, 2 decoder layers, 10 queries.
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import pytest
@@ -16,14 +15,16 @@ import torch.nn.functional as F
 
 from detr3d.boxes import decode_code
 from detr3d.classes import CLASSES
+from detr3d.cli import main
+from detr3d.config import ModelConfig
 from detr3d.convert import (
     ORIGINAL_CLASSES,
     ConversionError,
     convert_box_code_rows,
     convert_checkpoint,
 )
-from detr3d.engine import ModelConfig, build_model, load_checkpoint
-from detr3d.nuscenes_cli import COMMANDS, add_subcommands
+from detr3d.models import build_model
+from detr3d.training.checkpoint import load_checkpoint
 
 C, LAYERS, QUERIES, FFN = 32, 2, 10, 512
 RESNET18_CHANNELS = (64, 128, 256, 512)
@@ -129,7 +130,7 @@ def _old_cls(sd: dict, i: int, x: torch.Tensor) -> torch.Tensor:
 def converted():
     sd = original_state_dict()
     new, report = convert_checkpoint(sd)
-    model = build_model(report.model_config).eval()
+    model = build_model(ModelConfig(**report.model_config)).eval()
     model.load_state_dict(new, strict=True)
     return sd, new, report, model
 
@@ -141,7 +142,6 @@ def test_loads_strictly_and_infers_the_config(converted):
         "num_queries": QUERIES,
         "num_layers": LAYERS,
         "embed_dims": C,
-        "num_points": 1,
         "frozen_stages": 1,
         "norm": "frozen",
         "norm_eval": True,
@@ -280,7 +280,7 @@ def test_dcn_offsets_reported_and_unknown_keys_refused():
     dcn = [k for k in sd if "conv_offset" in k]
     assert len(dcn) == 8 and sorted(report.not_mapped) == sorted(dcn)
     assert not report.equivalent and "NOT equivalent" in report.summary()
-    model = build_model(report.model_config)
+    model = build_model(ModelConfig(**report.model_config))
     model.load_state_dict(new, strict=True)  # the DCN conv2 weights land on the plain convs
     assert torch.equal(model.backbone.layer4[1].conv2.weight, sd["img_backbone.layer4.1.conv2.weight"])
 
@@ -303,17 +303,13 @@ def test_dcn_offsets_reported_and_unknown_keys_refused():
 def test_convert_checkpoint_command(tmp_path, capsys):
     src, out = tmp_path / "detr3d_orig.pth", tmp_path / "converted" / "model.pth"
     torch.save({"meta": {"CLASSES": list(ORIGINAL_CLASSES)}, "state_dict": original_state_dict()}, src)
-    parser = argparse.ArgumentParser(prog="detr3d")
-    add_subcommands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["convert-checkpoint", str(src), str(out)])
-    assert COMMANDS[args.command](args) == 0
+    assert main(["convert-checkpoint", str(src), str(out)]) == 0
     assert "converted checkpoint written" in capsys.readouterr().out
     ckpt = load_checkpoint(out)
-    model = build_model(ModelConfig.from_dict(ckpt["model_config"]))
+    model = build_model(ModelConfig(**ckpt["model_config"]))
     model.load_state_dict(ckpt["model"], strict=True)
     assert ckpt["converted_from"]["report"]["equivalent"] is True
     # a file that is not a checkpoint: exit code 2 and a message
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
-    args = parser.parse_args(["convert-checkpoint", str(tmp_path / "junk.pth"), str(tmp_path / "x.pth")])
-    assert COMMANDS[args.command](args) == 2
+    assert main(["convert-checkpoint", str(tmp_path / "junk.pth"), str(tmp_path / "x.pth")]) == 2
     assert "cannot be loaded" in capsys.readouterr().err

@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from detr3d.cli import main
+from detr3d.config import ModelConfig
 from detr3d.datasets.rig import camera_rig
 from detr3d.datasets.synthetic import SyntheticNuScenes
-from detr3d.engine import ModelConfig, build_model
+from detr3d.models import build_model
 from detr3d.viz import plot_bev, plot_cameras, project_corners, run_sample, visualize
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

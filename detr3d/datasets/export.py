@@ -31,7 +31,6 @@ and "1" otherwise, one category per detection class that ``category_to_detection
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -39,9 +38,11 @@ from typing import Any
 
 import numpy as np
 
-from detr3d.boxes import matrix_to_quaternion, yaw_to_quaternion
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.rig import CAM_NAMES, load_rig
+from detr3d.datasets.synthetic import SyntheticNuScenes
+from detr3d.geometry import lidar_to_global, matrix_to_quaternion, upright_global_yaw, yaw_to_quaternion
+from detr3d.io import write_json
 
 __all__ = [
     "ATTRIBUTE_DESCRIPTIONS",
@@ -50,8 +51,6 @@ __all__ = [
     "EXPORT_INFO_FILE",
     "export_nuscenes",
     "split_scene_names",
-    "upright_global_xy",
-    "upright_global_yaw",
 ]
 
 EXPORT_INFO_FILE = "detr3d_synthetic_export.json"
@@ -186,14 +185,6 @@ def _pose_record(token: str, timestamp: int, transform: np.ndarray) -> dict[str,
     }
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=0, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def _lidar_points(boxes: np.ndarray) -> np.ndarray:
     """(P, 5) float32 x, y, z, intensity, ring: the box centres and four ground points (lidar frame)."""
     ground = np.array([[5.0, 0.0, -1.8], [-5.0, 0.0, -1.8], [0.0, 5.0, -1.8], [0.0, -5.0, -1.8]])
@@ -203,35 +194,6 @@ def _lidar_points(boxes: np.ndarray) -> np.ndarray:
     out[:, 3] = 50.0
     out[:, 4] = np.arange(len(xyz)) % 32
     return out
-
-
-def upright_global_xy(xy_lidar: np.ndarray, lidar2global_rot: np.ndarray) -> np.ndarray:
-    """Global-frame horizontal vectors (K, 3) whose projections onto the LIDAR_TOP xy plane are ``xy_lidar``.
-
-    The loader's lidar-frame yaw and velocity are the (x, y) of the global heading / velocity rotated into
-    the (slightly tilted) lidar frame, z dropped (the mmdet3d convention). For a horizontal global vector
-    that is invertible: it lies in ``span(u, v)`` with ``u = R (x, y, 0)``, ``v = R e_z``, and is the
-    combination with global z 0, ``d = u - (u_z / v_z) v``; then ``(R^T d)_xy = (x, y)`` exactly. NaN in,
-    NaN out.
-    """
-    rot = np.asarray(lidar2global_rot, dtype=np.float64)
-    xy = np.asarray(xy_lidar, dtype=np.float64).reshape(-1, 2)
-    u = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1) @ rot.T
-    v = rot[:, 2]
-    return u - (u[:, 2:3] / v[2]) * v[None]
-
-
-def upright_global_yaw(yaw_lidar: np.ndarray, lidar2global_rot: np.ndarray) -> np.ndarray:
-    """Global heading (K,) of upright boxes whose LIDAR_TOP-frame yaw (K,) is ``yaw_lidar``.
-
-    The lidar-frame yaw is the azimuth of the heading projected onto the lidar xy plane (the mmdet3d
-    convention); `upright_global_xy` of ``(cos, sin)`` is the horizontal heading, so mapping the upright
-    global box back into the lidar frame gives ``yaw_lidar`` again exactly, as nuScenes ground truth (upright
-    in the global frame) does.
-    """
-    yaw = np.asarray(yaw_lidar, dtype=np.float64).reshape(-1)
-    d = upright_global_xy(np.stack([np.cos(yaw), np.sin(yaw)], axis=1), lidar2global_rot)
-    return np.arctan2(d[:, 1], d[:, 0])
 
 
 def _global_annotations(
@@ -284,8 +246,6 @@ def export_nuscenes(
     ``progress`` (e.g. ``print``) gets one line per scene. Needs Pillow and nuscenes-devkit (the extra).
     """
     image_module = _require("PIL.Image")
-    from detr3d.datasets.synthetic import SyntheticNuScenes
-
     if not isinstance(version, str) or not version or os.sep in version or version.startswith("."):
         raise ValueError(f"version: expected a folder name such as 'v1.0-mini', got {version!r}")
     names = split_scene_names(version)
@@ -387,7 +347,7 @@ def export_nuscenes(
                 meta = rendered["meta"]
                 timestamp = int(meta["timestamp"])
                 ego2global = np.asarray(meta["ego2global"], dtype=np.float64)
-                lidar2global = ego2global @ np.asarray(meta["lidar2ego"], dtype=np.float64)
+                lidar2global = lidar_to_global(meta)
                 sample_token = meta["sample_token"]
                 samples.append(
                     {
@@ -521,8 +481,8 @@ def export_nuscenes(
         }
     ]
     for name in _TABLES:
-        _write_json(table_dir / f"{name}.json", tables[name])
-    _write_json(
+        write_json(table_dir / f"{name}.json", tables[name], indent=0)
+    write_json(
         root / EXPORT_INFO_FILE,
         {
             "version": version,
@@ -532,5 +492,6 @@ def export_nuscenes(
             "scenes_per_split": counts,
             "scenes": scene_info,
         },
+        indent=0,
     )
     return root

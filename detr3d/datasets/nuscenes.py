@@ -53,10 +53,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from detr3d.boxes import PC_RANGE, box_corners, quaternion_to_matrix, result_dict_to_box
+from detr3d.boxes import PC_RANGE, result_dict_to_box
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.rig import CAM_NAMES, scaled_image_size
 from detr3d.datasets.sample import normalize_images, resolve_normalization
+from detr3d.geometry import box_corners, quaternion_to_matrix
 
 __all__ = [
     "INSTALL_HINT",

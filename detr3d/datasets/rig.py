@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from detr3d.geometry import quaternion_to_matrix
+
 #: The camera order of the contract (and of the mmdet3d nuScenes infos).
 CAM_NAMES: tuple[str, ...] = (
     "CAM_FRONT",
@@ -40,24 +42,6 @@ def _rig_text() -> str:
 def load_rig() -> dict[str, Any]:
     """The parsed rig JSON (a fresh dict each call, so callers may mutate it)."""
     return json.loads(_rig_text())
-
-
-def quaternion_to_matrix(q_wxyz: Any) -> np.ndarray:
-    """Rotation matrix (3, 3) float64 of a quaternion given as (w, x, y, z); normalised first."""
-    q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1)
-    if q.shape != (4,) or not np.all(np.isfinite(q)):
-        raise ValueError(f"q_wxyz: expected 4 finite numbers (w, x, y, z), got {q_wxyz!r}")
-    norm = float(np.linalg.norm(q))
-    if norm < 1e-12:
-        raise ValueError("q_wxyz: zero quaternion")
-    w, x, y, z = q / norm
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _sensor_dict(sensor: str | dict[str, Any]) -> dict[str, Any]:

@@ -34,6 +34,8 @@ import numpy as np
 from detr3d.boxes import boxes_to_result_dicts
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.nuscenes import open_nuscenes, require_devkit, split_scenes
+from detr3d.geometry import lidar_to_global, upright_global_xy, upright_global_yaw, yaw_to_quaternion
+from detr3d.io import write_json
 
 __all__ = [
     "MAX_BOXES_PER_SAMPLE",
@@ -67,17 +69,6 @@ _RESULT_KEYS = (
 _TP_SHORT = {"trans_err": "ATE", "scale_err": "ASE", "orient_err": "AOE", "vel_err": "AVE", "attr_err": "AAE"}
 
 
-def _lidar2global(meta: Mapping[str, Any]) -> np.ndarray:
-    try:
-        ego2global = np.asarray(meta["ego2global"], dtype=np.float64)
-        lidar2ego = np.asarray(meta["lidar2ego"], dtype=np.float64)
-    except KeyError as err:
-        raise ValueError(
-            f"meta: needs 'ego2global' and 'lidar2ego' to convert to the global frame ({err})"
-        ) from err
-    return ego2global @ lidar2ego
-
-
 def detections_to_results(detections: Mapping[str, Any], meta: Mapping[str, Any]) -> list[dict[str, Any]]:
     """Decoded detections of one sample (``boxes (K, 9)`` lidar frame, ``scores (K,)``, ``labels (K,)``)
     -> nuScenes result dicts in the global frame, each with ``sample_token`` (see the module doc)."""
@@ -85,7 +76,7 @@ def detections_to_results(detections: Mapping[str, Any], meta: Mapping[str, Any]
         detections["boxes"],
         detections["scores"],
         detections["labels"],
-        _lidar2global(meta),
+        lidar_to_global(meta),
         sample_token=meta["sample_token"],
     )
 
@@ -96,22 +87,19 @@ def ground_truth_to_results(
     """The loader's LIDAR_TOP ground truth of one sample -> nuScenes box dicts as the devkit stores them.
 
     The exact inverse of `detr3d.datasets.nuscenes` for upright global boxes: centre by ``lidar2global``, the
-    rotation the yaw quaternion of the horizontal heading (`detr3d.datasets.export.upright_global_yaw`), the
+    rotation the yaw quaternion of the horizontal heading (`detr3d.geometry.upright_global_yaw`), the
     velocity the horizontal global vector with the lidar-frame (vx, vy) (`upright_global_xy`; NaN stays
     NaN). (`detections_to_results` instead rotates the box with the full lidar2global rotation, mmdet3d's
     convention for predictions; with the ~1.4 degree tilt of LIDAR_TOP the two differ at second order.)
     Adds ``sample_token``, ``num_pts`` (from meta, when present) and ``ego_translation`` (the LIDAR_TOP ego
     position, `detr3d.evaluation.metric`'s meaning) when asked.
     """
-    from detr3d.boxes import yaw_to_quaternion
-    from detr3d.datasets.export import upright_global_xy, upright_global_yaw
-
     b = np.asarray(boxes.detach().cpu() if hasattr(boxes, "detach") else boxes, dtype=np.float64).reshape(
         -1, 9
     )
     labels = np.asarray(labels).reshape(-1).tolist()
     attributes = np.asarray(attributes).reshape(-1).tolist()
-    transform = _lidar2global(meta)
+    transform = lidar_to_global(meta)
     rot, trans = transform[:3, :3], transform[:3, 3]
     centres = b[:, :3] @ rot.T + trans
     yaws = upright_global_yaw(b[:, 6], rot)
@@ -203,13 +191,7 @@ def write_submission(
             )
         results = {token: results.get(token, []) for token in tokens}
     meta = dict(SUBMISSION_META if meta is None else meta)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump({"meta": meta, "results": results}, f, allow_nan=False)
-    os.replace(tmp, path)
-    return path
+    return write_json(path, {"meta": meta, "results": results}, indent=None)
 
 
 def split_sample_tokens(nusc: Any, split: str | Sequence[str]) -> list[str]:

@@ -1,13 +1,13 @@
 """Auxiliary image-space supervision of the FPN features: per camera, a class heatmap of projected box
-centres and the centres' log depth (CenterNet-style), optionally the boxes' heading relative to the
-viewing ray, trained next to the set loss.
+centres and the centres' log depth (CenterNet-style), trained next to the set loss with its own criterion
+(`DenseCriterion`).
 
 Why: the paper never trains its backbone from scratch. It starts from an FCOS3D checkpoint, a backbone
 already taught monocular 3D detection on nuScenes, so the features at a query's projected reference point
 already say "a car, about this far". Trained from random weights, DETR3D's only signal to the backbone is
 the set loss through a few hundred sampled points per image, and it barely moves it in the minutes a CPU
 demo has. This head gives every feature pixel that signal (what FCOS3D pre-training gives), on the finest
-FPN level only. It is off in the paper configurations (``dense_weight=0``). At inference it is used only
+FPN level only. It is off in the paper configurations (``model.dense_head=false``). At inference it is used only
 when the model takes proposal queries (detr3d.models.proposals: its peaks seed extra decoder queries); otherwise
 `Detr3D` runs it only in training mode.
 """
@@ -21,10 +21,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from detr3d.boxes import box_corners
+from detr3d.geometry import box_corners
 from detr3d.models.head import CLS_PRIOR_PROB
 
-__all__ = ["CentreHeatmapHead", "centre_heatmap_loss", "centre_heatmap_targets"]
+__all__ = ["CentreHeatmapHead", "DenseCriterion", "centre_heatmap_loss", "centre_heatmap_targets"]
 
 #: Projected depth below this (metres) counts as behind the camera (the sampling op's eps is 1e-5; a box
 #: centre closer than 10 cm to the image plane is not a usable image-space target either).
@@ -32,21 +32,17 @@ _MIN_DEPTH = 0.1
 
 
 class CentreHeatmapHead(nn.Module):
-    """FPN level -> per-camera ``(B, N, K + 1, H, W)``: K class-centre logits and one log-depth channel,
-    with ``heading`` two more: (sin, cos) of the heading relative to the centre's azimuth from the lidar
-    origin (the angle the image shows), ``(B, N, K + 3, H, W)``."""
+    """FPN level -> per-camera ``(B, N, K + 1, H, W)``: K class-centre logits and one log-depth channel."""
 
-    def __init__(
-        self, in_channels: int, num_classes: int = 10, level: int = 0, heading: bool = False
-    ) -> None:
+    def __init__(self, in_channels: int, num_classes: int = 10, level: int = 0) -> None:
         super().__init__()
         if level < 0:
             raise ValueError(f"level: expected a non-negative FPN level index, got {level}")
-        self.num_classes, self.level, self.heading = num_classes, level, heading
+        self.num_classes, self.level = num_classes, level
         self.conv = nn.Sequential(nn.Conv2d(in_channels, in_channels, 3, padding=1), nn.ReLU(inplace=True))
-        self.out = nn.Conv2d(in_channels, num_classes + (3 if heading else 1), 1)
+        self.out = nn.Conv2d(in_channels, num_classes + 1, 1)
         nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)  # heading (0, 0); classes at the focal prior, depth at e^3 = 20 m
+        nn.init.zeros_(self.out.bias)  # classes at the focal prior, depth at e^3 = 20 m
         with torch.no_grad():
             self.out.bias[:num_classes] = -math.log((1 - CLS_PRIOR_PROB) / CLS_PRIOR_PROB)
             self.out.bias[num_classes] = 3.0
@@ -69,8 +65,7 @@ def centre_heatmap_targets(
     image_size: Sequence[float],
     feature_size: Sequence[int],
     num_classes: int = 10,
-    depth_support: float = 1.0,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Targets of `CentreHeatmapHead` for a batch.
 
     gt_boxes[b] (M, 9) and gt_labels[b] (M,) in the lidar frame; lidar2img (B, N, 4, 4) into an image of
@@ -78,18 +73,9 @@ def centre_heatmap_targets(
     (i + 0.5) * H / H_f, as the sampling op reads features). Returns ``heatmap`` (B, N, K, H_f, W_f) in
     [0, 1] with exactly 1 at each visible centre's pixel (a Gaussian of sigma = 1/6 of the box's projected
     extent around it, the max over overlapping boxes), ``depth`` (B, N, H_f, W_f) the log centre depth
-    of the box whose Gaussian is strongest on a pixel (the nearest of tied boxes) and ``depth_weight``
-    (same shape) that Gaussian's value where it is at least ``depth_support``, else 0, and ``heading``
-    (B, N, 2, H_f, W_f) the same box's (sin, cos) of its yaw minus the azimuth of its centre from the lidar
-    origin, zero where ``depth_weight`` is.
-
-    A support below 1 (``TrainConfig.dense_depth_support``) also trains the depth around each centre: a
-    proposal (detr3d.models.proposals) reads the depth at its heatmap peak, often a neighbour of the centre pixel.
-    The default (1: the centre pixels only) is what the demo was measured with; 0.5 removed a +0.5 m
-    depth bias at 15-30 m in a 20-minute run but gained nothing beyond the noise between runs.
+    at the centre pixels (of the nearest box where centres share a pixel), and ``depth_mask`` (same
+    shape) 1 at those pixels, else 0: the depth is supervised at the centres only.
     """
-    if not 0.0 < depth_support <= 1.0:
-        raise ValueError(f"depth_support: expected a number in (0, 1], got {depth_support!r}")
     B, N = lidar2img.shape[:2]
     Hf, Wf = int(feature_size[0]), int(feature_size[1])
     H, W = float(image_size[0]), float(image_size[1])
@@ -143,53 +129,36 @@ def centre_heatmap_targets(
         pixels = ((b * N + cam_idx) * (Hf * Wf))[:, None] + plane
         blobs = blobs.flatten(1)
         strongest.scatter_reduce_(0, pixels.flatten(), blobs.flatten(), "amax")
-        relative_yaw = boxes[box_idx, 6] - torch.atan2(boxes[box_idx, 1], boxes[box_idx, 0])
-        supports.append((pixels, blobs, cz[cam_idx, box_idx], relative_yaw))
-    owners = []
-    for pixels, blobs, centre_depth, _ in supports:  # a pixel takes its strongest box's depth (ties: nearest)
-        wins = (blobs >= depth_support) & (blobs >= strongest[pixels])
+        supports.append((pixels, blobs, cz[cam_idx, box_idx]))
+    for pixels, blobs, centre_depth in supports:  # a centre pixel takes its nearest box's depth
+        wins = (blobs >= 1.0) & (blobs >= strongest[pixels])
         nearest.scatter_reduce_(0, pixels[wins], centre_depth[:, None].expand_as(blobs)[wins], "amin")
-        owners.append(wins)
-    yaw = torch.zeros_like(strongest)
-    for (pixels, blobs, centre_depth, relative_yaw), wins in zip(supports, owners, strict=True):
-        wins &= centre_depth[:, None] == nearest[pixels]  # ... and that box's heading
-        yaw[pixels[wins]] = relative_yaw[:, None].expand_as(blobs)[wins]
     heatmap = heatmap.view(B, N, num_classes, Hf, Wf)
     supported = torch.isfinite(nearest)
     depth = torch.where(supported, nearest, torch.ones_like(nearest)).log().view(B, N, Hf, Wf)
-    depth_weight = torch.where(supported, strongest, torch.zeros_like(strongest)).view(B, N, Hf, Wf)
-    heading = (torch.stack((yaw.sin(), yaw.cos())) * supported).view(2, B, N, Hf, Wf).permute(1, 2, 0, 3, 4)
-    return heatmap, depth, depth_weight, heading
+    depth_mask = torch.where(supported, strongest, torch.zeros_like(strongest)).view(B, N, Hf, Wf)
+    return heatmap, depth, depth_mask
 
 
 def centre_heatmap_loss(
     prediction: Tensor,
     heatmap: Tensor,
     depth: Tensor,
-    depth_weight: Tensor,
-    heading: Tensor | None = None,
+    depth_mask: Tensor,
     alpha: float = 2.0,
     beta: float = 4.0,
-    depth_loss_weight: float = 1.0,
+    dense_depth_weight: float = 1.0,
     num_reduce: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
-    """CenterNet's penalty-reduced focal loss on the class channels plus ``depth_loss_weight`` times L1 on
-    log depth (training passes ``TrainConfig.dense_depth_weight``, 5) and L1 on the heading's sin, cos when
-    the prediction has those channels, both weighted per pixel by ``depth_weight``
-    (`centre_heatmap_targets`), all divided by the number of centres (after ``num_reduce``, e.g. the mean
-    over ranks; at least 1). prediction (B, N, K + 1, H, W) or (B, N, K + 3, H, W) logits."""
+    """CenterNet's penalty-reduced focal loss on the class channels plus ``dense_depth_weight`` times L1 on
+    log depth at the ``depth_mask`` pixels (`centre_heatmap_targets`), divided by the number of centres
+    (after ``num_reduce``, e.g. the mean over ranks; at least 1). prediction (B, N, K + 1, H, W) logits."""
     num_classes = heatmap.shape[2]
-    if prediction.shape[:2] != heatmap.shape[:2] or prediction.shape[2] not in (
-        num_classes + 1,
-        num_classes + 3,
-    ):
+    if prediction.shape[:2] != heatmap.shape[:2] or prediction.shape[2] != num_classes + 1:
         raise ValueError(
-            f"prediction: expected (B, N, {num_classes + 1} or {num_classes + 3}, H, W) matching the targets "
+            f"prediction: expected (B, N, {num_classes + 1}, H, W) matching the targets "
             f"{tuple(heatmap.shape)}, got {tuple(prediction.shape)}"
         )
-    with_heading = prediction.shape[2] == num_classes + 3
-    if with_heading and heading is None:
-        raise ValueError("heading: expected the heading targets for a prediction with heading channels")
     logits = prediction[:, :, :num_classes].float()
     pos = heatmap.eq(1.0)
     log_p = F.logsigmoid(logits)
@@ -202,9 +171,37 @@ def centre_heatmap_loss(
         num = num_reduce(num)
     num = num.clamp(min=1.0)
     depth_pred = prediction[:, :, num_classes].float()
-    depth_loss = ((depth_pred - depth).abs() * depth_weight).sum()
-    total = pos_loss + neg_loss + depth_loss_weight * depth_loss
-    if with_heading:
-        heading_pred = prediction[:, :, num_classes + 1 :].float()
-        total = total + ((heading_pred - heading).abs() * depth_weight[:, :, None]).sum()
-    return total / num
+    depth_loss = ((depth_pred - depth).abs() * depth_mask).sum()
+    return (pos_loss + neg_loss + dense_depth_weight * depth_loss) / num
+
+
+class DenseCriterion(nn.Module):
+    """The dense head's loss of a batch: `centre_heatmap_targets` from the ground truth, then
+    `centre_heatmap_loss` with the depth term weighted ``dense_depth_weight`` (`TrainConfig`)."""
+
+    def __init__(self, num_classes: int = 10, dense_depth_weight: float = 1.0) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.dense_depth_weight = dense_depth_weight
+
+    def forward(
+        self,
+        dense_logits: Tensor,
+        gt_boxes: Sequence[Tensor],
+        gt_labels: Sequence[Tensor],
+        lidar2img: Tensor,
+        image_size: Sequence[float],
+        num_reduce: Callable[[Tensor], Tensor] | None = None,
+    ) -> Tensor:
+        """dense_logits (B, N, K + 1, H_f, W_f); gt per sample as in `centre_heatmap_targets` -> scalar."""
+        heatmap, depth, depth_mask = centre_heatmap_targets(
+            gt_boxes, gt_labels, lidar2img, image_size, dense_logits.shape[-2:], num_classes=self.num_classes
+        )
+        return centre_heatmap_loss(
+            dense_logits,
+            heatmap,
+            depth,
+            depth_mask,
+            dense_depth_weight=self.dense_depth_weight,
+            num_reduce=num_reduce,
+        )

@@ -1,7 +1,7 @@
 """The DETR3D detector: a shared ResNet + FPN over all camera images, then the query head.
 
-`Detr3D` only wires the three rooms together; `build_detr3d` builds the paper's configuration
-(any ResNet depth) with plain arguments instead of a config registry.
+`Detr3D` only wires the rooms together; `build_model` builds it from its `ModelConfig` (the paper's
+configuration at any ResNet depth, or the demo's), without a registry.
 """
 
 from __future__ import annotations
@@ -12,13 +12,16 @@ import torch
 from torch import Tensor, nn
 
 from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
+from detr3d.classes import CLASSES
+from detr3d.config import ModelConfig
+from detr3d.datasets.rig import CAM_NAMES
 from detr3d.models.backbone import ResNet
 from detr3d.models.dense_head import CentreHeatmapHead
 from detr3d.models.head import Detr3DHead, Sampler
 from detr3d.models.neck import FPN
-from detr3d.models.proposals import dense_proposals, peak_candidates
+from detr3d.models.proposals import dense_proposals
 
-__all__ = ["Detr3D", "build_detr3d"]
+__all__ = ["Detr3D", "build_model", "spread_reference_points"]
 
 
 class Detr3D(nn.Module):
@@ -100,8 +103,7 @@ class Detr3D(nn.Module):
     ) -> list[dict[str, Tensor]]:
         """images (B, N, 3, H, W); lidar2img (B, N, 4, 4); image_size (H, W) the matrices project into
         (None: the images' own H, W) -> per-layer dicts (see `Detr3DHead.forward`); in training mode with a
-        dense head, the last dict also holds ``dense_logits`` (B, N, K + 1, H_f, W_f), K + 3 channels with
-        its heading."""
+        dense head, the last dict also holds ``dense_logits`` (B, N, K + 1, H_f, W_f)."""
         if image_size is None:
             image_size = tuple(images.shape[-2:])
         feats = self.extract_features(images)
@@ -109,14 +111,6 @@ class Detr3D(nn.Module):
         if self.dense_head is not None and (self.training or self.head.num_proposals):
             dense_logits = self.dense_head(feats)
         if self.head.num_proposals:
-            N, _, Hf, Wf = dense_logits.shape[1:]
-            candidates = peak_candidates(dense_logits, self.dense_head.num_classes)
-            if self.head.num_proposals > candidates:
-                raise ValueError(
-                    f"proposal_queries={self.head.num_proposals}: images of {tuple(images.shape[-2:])} give the "
-                    f"dense head only {candidates} candidates ({N} cameras x {self.dense_head.num_classes} "
-                    f"classes x {Hf}x{Wf} pixels); use larger images or fewer proposal queries"
-                )
             proposals = dense_proposals(
                 dense_logits,
                 lidar2img,
@@ -148,51 +142,55 @@ class Detr3D(nn.Module):
         )
 
 
-def build_detr3d(
-    depth: int = 50,
-    num_queries: int = 900,
-    num_layers: int = 6,
-    embed_dims: int = 256,
-    num_points: int = 1,
-    frozen_stages: int = 1,
-    norm: str = "frozen",
-    style: str = "pytorch",
-    sampler: Sampler | None = None,
-    num_classes: int = 10,
-    num_cams: int = 6,
-    channels_last: bool = True,
-    dense_head: bool = False,
-    dropout: float = 0.1,
-    proposal_queries: int = 0,
-    ray_relative_heading: bool = False,
-    dense_heading: bool = False,
-) -> Detr3D:
-    """The paper's DETR3D: ResNet-``depth`` (all four stages) -> FPN (start_level=1, 4 levels,
-    ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries`` queries); ``dense_head`` adds
-    the auxiliary `CentreHeatmapHead` on the stride-8 level (its loss in training; not in the paper);
-    ``proposal_queries`` > 0 adds that many queries per sample from its heatmap peaks (detr3d.models.proposals;
-    needs ``dense_head``; not in the paper); ``ray_relative_heading`` regresses yaw and velocity relative to
-    the viewing ray (`Detr3DHead`; not in the paper); ``dense_heading`` adds the ray-relative heading to the
-    dense head's targets and, with proposals, its value at each peak to that query's yaw (not in the
-    paper)."""
-    if proposal_queries and not dense_head:
-        raise ValueError("proposal_queries: needs dense_head=True (the proposals are its heatmap peaks)")
-    backbone = ResNet(depth, out_indices=(0, 1, 2, 3), frozen_stages=frozen_stages, norm=norm, style=style)
-    neck = FPN(backbone.out_channels, out_channels=embed_dims, start_level=1, num_outs=4)
-    head = Detr3DHead(
-        num_classes=num_classes,
-        num_queries=num_queries,
-        embed_dims=embed_dims,
-        num_layers=num_layers,
-        num_cams=num_cams,
-        num_levels=4,
-        num_points=num_points,
-        dropout=dropout,
-        sampler=sampler,
-        num_proposals=proposal_queries,
-        ray_relative_heading=ray_relative_heading,
+def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:
+    """The `Detr3D` of a `ModelConfig`, in train mode: ResNet-``depth`` (all four stages) -> FPN
+    (start_level=1, 4 levels, ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries``
+    learned queries plus ``num_proposals`` from the dense head's peaks); ``dense_head`` adds the auxiliary
+    `CentreHeatmapHead` on the stride-8 level; ``reference_init="uniform"`` spreads the learned query priors
+    over the BEV range (`spread_reference_points`). ``sampler`` swaps the head's sampling op (None: the
+    fused `detr3d_ops.feature_sampling`; benchmarks pass the reference chain)."""
+    backbone = ResNet(
+        config.depth,
+        out_indices=(0, 1, 2, 3),
+        frozen_stages=config.frozen_stages,
+        norm=config.norm,
+        style=config.style,
     )
-    if dense_heading and not dense_head:
-        raise ValueError("dense_heading: needs dense_head=True (it adds channels to the dense head)")
-    dense = CentreHeatmapHead(embed_dims, num_classes, heading=dense_heading) if dense_head else None
-    return Detr3D(backbone, neck, head, channels_last=channels_last, dense_head=dense)
+    backbone.norm_eval = config.norm_eval
+    neck = FPN(backbone.out_channels, out_channels=config.embed_dims, start_level=1, num_outs=4)
+    head = Detr3DHead(
+        num_classes=len(CLASSES),
+        num_queries=config.num_queries,
+        embed_dims=config.embed_dims,
+        num_layers=config.num_layers,
+        num_cams=len(CAM_NAMES),
+        num_levels=4,
+        dropout=config.dropout,
+        sampler=sampler,
+        num_proposals=config.num_proposals,
+    )
+    dense = CentreHeatmapHead(config.embed_dims, len(CLASSES)) if config.dense_head else None
+    model = Detr3D(backbone, neck, head, dense_head=dense)
+    if config.reference_init == "uniform":
+        spread_reference_points(model.head)
+    return model.train()
+
+
+@torch.no_grad()
+def spread_reference_points(head: Detr3DHead, seed: int = 1, margin: float = 0.05) -> None:
+    """Re-initialise ``head.reference_points`` (the Linear from query_pos to the priors) so the initial
+    reference points lie (as nearly as a linear map of the query embedding allows) uniformly in the BEV
+    square ``[margin, 1 - margin]^2`` at normalised height 0.5 (about 1 m above the lidar-frame ground).
+
+    The paper's init (xavier weight, zero bias) leaves them at sigmoid(N(0, ~1.4^2)), bunched at the centre
+    and the corners; the demo uses this instead (``model.reference_init``): it lowers the loss early in
+    training from scratch. Least-squares fit of the weight (bias 0); exact when ``num_queries <=
+    embed_dims``. Deterministic: targets from ``seed``, the embedding as initialised.
+    """
+    query_pos = head._split_queries()[0].detach()
+    gen = torch.Generator().manual_seed(seed)
+    xy = torch.rand(query_pos.shape[0], 2, generator=gen) * (1.0 - 2.0 * margin) + margin
+    target = torch.cat((xy, torch.full_like(xy[:, :1], 0.5)), 1)
+    logits = torch.log(target / (1.0 - target))
+    head.reference_points.weight.copy_(torch.linalg.lstsq(query_pos, logits).solution.T)
+    head.reference_points.bias.zero_()

@@ -3,7 +3,7 @@
 branches and iterative reference-point refinement (the original ``with_box_refine=True`` configuration).
 
 Operation order and initialisation follow the original Detr3DTransformer / Detr3DTransformerDecoder /
-Detr3DCrossAtten / Detr3DHead. One extra, optional feature: ``num_points > 1`` (see `Detr3DCrossAttention`).
+Detr3DCrossAtten / Detr3DHead. One addition, off in the paper configurations: proposal queries (``num_proposals``).
 """
 
 from __future__ import annotations
@@ -51,12 +51,6 @@ class Detr3DCrossAttention(nn.Module):
     ``out = dropout(output_proj(sum_{n,p,l} w_{q,n,p,l} * valid * f_l(proj_n(ref_p)))) + query
     + position_encoder(inverse_sigmoid(ref))`` with ``w = sigmoid(Linear(query + query_pos))``.
 
-    ``num_points > 1`` (an extension; the paper and its config use 1): each query samples P points
-    ``ref + offset_p`` with ``offset = Linear(query + query_pos)`` in metres, per axis divided by the
-    pc_range span. The Linear's weight starts at 0 and its bias at a fixed pattern (as Deformable DETR's
-    sampling offsets): point 0 at the reference point, points 1..P-1 evenly on a circle of ``point_radius``
-    metres in the xy plane. Starting all P points exactly at the reference point would never separate them:
-    identical points get identical gradients. The position encoding always uses the reference point itself.
     """
 
     def __init__(
@@ -64,27 +58,20 @@ class Detr3DCrossAttention(nn.Module):
         embed_dims: int = 256,
         num_cams: int = 6,
         num_levels: int = 4,
-        num_points: int = 1,
         dropout: float = 0.1,
         pc_range: Sequence[float] = PC_RANGE,
         sampler: Sampler | None = None,
-        point_radius: float = 1.0,
     ) -> None:
         super().__init__()
         for name, value in (("embed_dims", embed_dims), ("num_cams", num_cams), ("num_levels", num_levels)):
             if value < 1:
                 raise ValueError(f"{name}: expected a positive int, got {value!r}")
-        if num_points < 1:
-            raise ValueError(f"num_points: expected a positive int, got {num_points!r}")
         self.embed_dims = embed_dims
         self.num_cams = num_cams
         self.num_levels = num_levels
-        self.num_points = num_points
-        self.point_radius = float(point_radius)
         self.pc_range = _check_pc_range(pc_range)
         self.sampler: Sampler = detr3d_ops.feature_sampling if sampler is None else sampler
-        self.attention_weights = nn.Linear(embed_dims, num_cams * num_points * num_levels)
-        self.sampling_offsets = nn.Linear(embed_dims, num_points * 3) if num_points > 1 else None
+        self.attention_weights = nn.Linear(embed_dims, num_cams * num_levels)
         self.output_proj = nn.Linear(embed_dims, embed_dims)
         self.dropout = nn.Dropout(dropout)
         self.position_encoder = nn.Sequential(
@@ -103,27 +90,6 @@ class Detr3DCrossAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.bias)
         nn.init.xavier_uniform_(self.output_proj.weight)
         nn.init.zeros_(self.output_proj.bias)
-        if self.sampling_offsets is not None:
-            nn.init.zeros_(self.sampling_offsets.weight)
-            with torch.no_grad():
-                self.sampling_offsets.bias.copy_(self._offset_pattern().flatten())
-
-    def _offset_pattern(self) -> Tensor:
-        """(P, 3) metres: the origin, then P - 1 points evenly on a circle of point_radius in the xy plane."""
-        angles = torch.arange(self.num_points - 1, dtype=torch.float32) * (
-            2 * math.pi / (self.num_points - 1)
-        )
-        ring = torch.stack((angles.cos(), angles.sin(), torch.zeros_like(angles)), -1) * self.point_radius
-        return torch.cat((torch.zeros(1, 3), ring))
-
-    def sampling_points(self, query: Tensor, reference_points: Tensor) -> Tensor:
-        """query (B, Q, C) (content + pos), reference_points (B, Q, 3) in [0, 1] -> (B, Q, 3) or (B, Q, P, 3)."""
-        if self.sampling_offsets is None:
-            return reference_points
-        B, Q, _ = query.shape
-        span = reference_points.new_tensor([self.pc_range[i + 3] - self.pc_range[i] for i in range(3)])
-        offsets = self.sampling_offsets(query).view(B, Q, self.num_points, 3) / span
-        return reference_points[:, :, None, :] + offsets
 
     def forward(
         self,
@@ -138,10 +104,10 @@ class Detr3DCrossAttention(nn.Module):
         lidar2img (B, N, 4, 4); image_size (H, W) of the padded image -> (B, Q, C)."""
         B, Q, _ = query.shape
         q = query + query_pos
-        weights = self.attention_weights(q).view(B, Q, self.num_cams, self.num_points, self.num_levels)
+        weights = self.attention_weights(q).view(B, Q, self.num_cams, 1, self.num_levels)
         sampled, _ = self.sampler(
             feats,
-            self.sampling_points(q, reference_points),
+            reference_points,
             lidar2img,
             image_size,
             pc_range=self.pc_range,
@@ -227,21 +193,6 @@ def _reg_branch(embed_dims: int, code_size: int) -> nn.Sequential:
     )
 
 
-def _rotate_heading(rest: Tensor, azimuth: Tensor) -> Tensor:
-    """Box-code entries 5: (log h, sin, cos[, vx, vy, ...]) regressed relative to the ray at ``azimuth``
-    (B, Q) -> the same entries in the lidar frame: yaw + azimuth, velocity rotated by azimuth."""
-    c, s = azimuth.cos().to(rest.dtype), azimuth.sin().to(rest.dtype)
-
-    def turn(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        return x * c - y * s, x * s + y * c
-
-    out = rest.clone()
-    out[..., 2], out[..., 1] = turn(rest[..., 2], rest[..., 1])  # (cos, sin) of the yaw
-    if rest.shape[-1] >= 5:
-        out[..., 3], out[..., 4] = turn(rest[..., 3], rest[..., 4])  # (vx, vy)
-    return out
-
-
 class Detr3DHead(nn.Module):
     """Object queries -> per-layer class logits and box codes, with iterative reference-point refinement.
 
@@ -252,10 +203,6 @@ class Detr3DHead(nn.Module):
     detached, so one call gives identical values and gradients). Box code layout: (cx, cy, log w, log l,
     cz, log h, sin, cos, vx, vy), entries other than the centre as regressed.
 
-    ``ray_relative_heading`` (not in the paper): the branch regresses yaw and velocity relative to the
-    azimuth of the box centre seen from the lidar origin, the angle the image shows (a car seen from its
-    side has a lidar-frame yaw that depends on where it is), and the code rotates them into the lidar
-    frame; the loss, the matching and the decoding see the same lidar-frame code either way.
     """
 
     def __init__(
@@ -266,7 +213,6 @@ class Detr3DHead(nn.Module):
         num_layers: int = 6,
         num_cams: int = 6,
         num_levels: int = 4,
-        num_points: int = 1,
         code_size: int = CODE_DIM,
         pc_range: Sequence[float] = PC_RANGE,
         sampler: Sampler | None = None,
@@ -274,7 +220,6 @@ class Detr3DHead(nn.Module):
         feedforward_dims: int = 512,
         dropout: float = 0.1,
         num_proposals: int = 0,
-        ray_relative_heading: bool = False,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -298,15 +243,9 @@ class Detr3DHead(nn.Module):
         self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 3)
         self.num_proposals = num_proposals
-        if ray_relative_heading and code_size < 8:
-            raise ValueError(
-                f"ray_relative_heading: needs code_size >= 8 (sin, cos of yaw), got {code_size!r}"
-            )
-        self.ray_relative_heading = ray_relative_heading
-        if (
-            num_proposals
-        ):  # queries given per sample (detr3d.models.proposals): content from the class, position
-            # from the point, encoded as the cross-attention encodes reference points
+        if num_proposals:
+            # Queries given per sample (detr3d.models.proposals): content from the class, position from
+            # the point, encoded as the cross-attention encodes reference points.
             self.proposal_content = nn.Embedding(num_classes, embed_dims)
             self.proposal_position = nn.Sequential(
                 nn.Linear(3, embed_dims),
@@ -316,9 +255,7 @@ class Detr3DHead(nn.Module):
             )
         self.layers = nn.ModuleList(
             DecoderLayer(
-                Detr3DCrossAttention(
-                    embed_dims, num_cams, num_levels, num_points, dropout, self.pc_range, sampler
-                ),
+                Detr3DCrossAttention(embed_dims, num_cams, num_levels, dropout, self.pc_range, sampler),
                 num_heads,
                 feedforward_dims,
                 dropout,
@@ -371,10 +308,7 @@ class Detr3DHead(nn.Module):
         offsets = torch.cat((reg[..., 0:2], reg[..., 4:5]), -1)
         centre = (offsets + inverse_sigmoid(reference_points)).sigmoid()
         metric = range_to_metres(centre, self.pc_range)
-        rest = reg[..., 5:]
-        if self.ray_relative_heading:
-            rest = _rotate_heading(rest, torch.atan2(metric[..., 1], metric[..., 0]).detach())
-        code = torch.cat((metric[..., 0:2], reg[..., 2:4], metric[..., 2:3], rest), -1)
+        code = torch.cat((metric[..., 0:2], reg[..., 2:4], metric[..., 2:3], reg[..., 5:]), -1)
         return code, centre
 
     def _check_inputs(self, feats: Sequence[Tensor], lidar2img: Tensor) -> None:
@@ -418,15 +352,6 @@ class Detr3DHead(nn.Module):
                 f"proposals['class_prior']: expected shape {(batch, self.num_proposals, self.num_classes)}, "
                 f"got {tuple(prior.shape)}"
             )
-        heading = proposals.get("heading_prior")
-        if heading is not None and (
-            tuple(heading.shape) != (batch, self.num_proposals, 2) or self.code_size < 8
-        ):
-            raise ValueError(
-                f"proposals['heading_prior']: expected shape {(batch, self.num_proposals, 2)} for a box code "
-                f"with (sin, cos) of the yaw (code_size >= 8, this head: {self.code_size}), "
-                f"got {tuple(heading.shape)}"
-            )
         labels = proposals["labels"]
         if labels.is_floating_point() or int(labels.min()) < 0 or int(labels.max()) >= self.num_classes:
             raise ValueError(f"proposals['labels']: expected class indices in [0, {self.num_classes})")
@@ -442,9 +367,7 @@ class Detr3DHead(nn.Module):
         ``proposals`` (only with ``num_proposals > 0``): ``reference_points`` (B, P, 3) in [0, 1] and class
         ``labels`` (B, P) of P = num_proposals extra queries per sample, appended after the learned ones,
         and optionally ``class_prior`` (B, P, num_classes), detached logits added to every layer's class
-        logits of those queries (the dense head's score of the peak: the decoder learns a correction), and
-        ``heading_prior`` (B, P, 2), a detached (sin, cos) added to every layer's yaw entries of those
-        queries (the dense head's heading at the peak, likewise).
+        logits of those queries (the dense head's score of the peak: the decoder learns a correction).
 
         Returns one dict per layer: ``cls_logits`` (B, Q, num_classes), ``box_code`` (B, Q, code_size) with
         centres in metres, ``reference_points`` (B, Q, 3) in [0, 1], the points the layer sampled at
@@ -464,11 +387,8 @@ class Detr3DHead(nn.Module):
             class_prior = proposals.get("class_prior")
             if class_prior is not None:  # zero for the learned queries
                 class_prior = F.pad(class_prior.detach(), (0, 0, self.num_queries, 0))
-            heading_prior = proposals.get("heading_prior")
-            if heading_prior is not None:  # onto the box code's (sin, cos) entries 6, 7 of the proposals
-                heading_prior = F.pad(heading_prior.detach(), (6, self.code_size - 8, self.num_queries, 0))
         else:
-            class_prior = heading_prior = None
+            class_prior = None
         # All layers sample the same levels: with the project's samplers they share one feature-gradient
         # buffer per level (detr3d_ops.SharedFeatures) instead of returning six dense gradients to sum.
         known = (detr3d_ops.feature_sampling, detr3d_ops.reference.feature_sampling)
@@ -480,8 +400,6 @@ class Detr3DHead(nn.Module):
         ):
             query = layer(query, query_pos, feats, reference, lidar2img, image_size)
             box_code, centre = self._box_code(reg_branch(query), reference)
-            if heading_prior is not None:
-                box_code = box_code + heading_prior.to(box_code.dtype)
             cls_logits = cls_branch(query)
             if class_prior is not None:
                 cls_logits = cls_logits + class_prior.to(cls_logits.dtype)

@@ -8,8 +8,7 @@ points (as 2D-guided query methods such as MV2D and Far3D do) turns it into a re
 instead of a searcher of the whole BEV range. Each proposal also carries the dense head's logit of its class at
 its peak, which the head adds (detached) to that query's logit of that class: the decoder learns a correction of
 a score that is already useful, the way TransFusion's heatmap-initialised queries keep their heatmap score.
-On in the CPU configuration (``ModelConfig.cpu_demo``: 100 per sample), off in the paper's
-(``ModelConfig.proposal_queries = 0``).
+On in the demo configuration (``model.num_proposals``: 100 per sample), off in the paper's (0).
 """
 
 from __future__ import annotations
@@ -20,41 +19,34 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from detr3d.boxes import range_to_metres
-
-__all__ = ["peak_candidates", "heatmap_peaks", "lift_peaks", "dense_proposals"]
+__all__ = ["dense_proposals", "heatmap_peaks", "lift_peaks"]
 
 
-def peak_candidates(dense_logits: Tensor, num_classes: int) -> int:
-    """How many peaks a dense output can give per sample at most: cameras x classes x pixels."""
-    N, H, W = dense_logits.shape[1], dense_logits.shape[-2], dense_logits.shape[-1]
-    return N * num_classes * H * W
+def heatmap_peaks(dense_logits: Tensor, num_classes: int, num_proposals: int) -> dict[str, Tensor]:
+    """The ``num_proposals`` highest local maxima (3x3) of the class heatmaps over all cameras of each sample.
 
-
-def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, Tensor]:
-    """The ``k`` highest local maxima (3x3) of the class heatmaps over all cameras of each sample.
-
-    dense_logits (B, N, K + 1, H_f, W_f) (class logits, then log depth) or (B, N, K + 3, H_f, W_f) (then
-    the ray-relative heading's sin, cos). Returns per sample (B, k): ``scores`` (sigmoid), ``labels``,
-    ``cams``, ``rows``, ``cols``, ``log_depth`` and ``class_logits`` at the peak, and ``heading`` (B, k, 2)
-    with the heading channels. When a sample has fewer than ``k`` local maxima the rest are its next-best
-    pixels (shapes stay fixed).
+    dense_logits (B, N, K + 1, H_f, W_f) (class logits, then log depth). Returns per sample
+    (B, num_proposals): ``scores`` (sigmoid), ``labels``, ``cams``, ``rows``, ``cols``, ``log_depth`` and
+    ``class_logits`` at the peak. When a sample has fewer local maxima the rest are its next-best pixels
+    (shapes stay fixed).
     """
-    if dense_logits.dim() != 5 or dense_logits.shape[2] not in (num_classes + 1, num_classes + 3):
+    if dense_logits.dim() != 5 or dense_logits.shape[2] != num_classes + 1:
         raise ValueError(
-            f"dense_logits: expected (B, N, {num_classes + 1} or {num_classes + 3}, H, W), "
-            f"got {tuple(dense_logits.shape)}"
+            f"dense_logits: expected (B, N, {num_classes + 1}, H, W), got {tuple(dense_logits.shape)}"
         )
     B, N, _, H, W = dense_logits.shape
-    candidates = peak_candidates(dense_logits, num_classes)
-    if not 1 <= k <= candidates:
-        raise ValueError(f"k: expected 1 .. {candidates} (cameras x classes x pixels), got {k}")
+    candidates = N * num_classes * H * W
+    if not 1 <= num_proposals <= candidates:
+        raise ValueError(
+            f"num_proposals: expected 1 .. {candidates} (cameras x classes x pixels of the dense head's "
+            f"{H}x{W} output), got {num_proposals}; use larger images or fewer proposals"
+        )
     logits = dense_logits.detach().float().contiguous()  # sigmoid rounds alike in every layout
     heat = logits[:, :, :num_classes].sigmoid().flatten(0, 1)  # (B N, K, H, W)
     is_peak = heat == F.max_pool2d(heat, 3, stride=1, padding=1)
     # Non-peaks rank after every peak (scores are in (0, 1)), so they only fill in when peaks run out.
     rank = torch.where(is_peak, heat + 1.0, heat).reshape(B, -1)
-    index = rank.topk(k, dim=1).indices  # (B, k) over (N, K, H, W)
+    index = rank.topk(num_proposals, dim=1).indices  # (B, num_proposals) over (N, K, H, W)
     cams = index // (num_classes * H * W)
     labels = index // (H * W) % num_classes
     rows = index // W % H
@@ -69,8 +61,6 @@ def heatmap_peaks(dense_logits: Tensor, num_classes: int, k: int) -> dict[str, T
         "log_depth": logits[batch, cams, num_classes, rows, cols],
         "class_logits": logits[batch, cams, :num_classes, rows, cols],
     }
-    if dense_logits.shape[2] == num_classes + 3:
-        peaks["heading"] = logits[batch, cams, num_classes + 1 :, rows, cols]
     return peaks
 
 
@@ -82,7 +72,7 @@ def lift_peaks(
     pc_range: Sequence[float],
     eps: float = 1e-3,
 ) -> Tensor:
-    """Peaks (from `heatmap_peaks`) -> 3D points (B, k, 3) normalised by ``pc_range`` into [eps, 1 - eps].
+    """Peaks (from `heatmap_peaks`) -> 3D points (B, num_proposals, 3) normalised by ``pc_range`` into [eps, 1 - eps].
 
     A peak at feature pixel (row, col) stands for the image point at that pixel's centre,
     ((col + 0.5) W / W_f, (row + 0.5) H / H_f) in the ``image_size`` (H, W) frame ``lidar2img`` (B, N, 4, 4)
@@ -96,7 +86,7 @@ def lift_peaks(
     depth = peaks["log_depth"].double().exp()
     u = (peaks["cols"].double() + 0.5) * (W / Wf)
     v = (peaks["rows"].double() + 0.5) * (H / Hf)
-    image_points = torch.stack((u * depth, v * depth, depth, torch.ones_like(depth)), dim=-1)  # (B, k, 4)
+    image_points = torch.stack((u * depth, v * depth, depth, torch.ones_like(depth)), dim=-1)  # (B, P, 4)
     img2lidar = torch.linalg.inv(lidar2img.detach().double())  # (B, N, 4, 4)
     batch = torch.arange(B, device=lidar2img.device)[:, None]
     lidar = torch.einsum("bkij,bkj->bki", img2lidar[batch, peaks["cams"]], image_points)
@@ -113,31 +103,22 @@ def dense_proposals(
     image_size: Sequence[float],
     pc_range: Sequence[float],
     num_classes: int,
-    k: int,
+    num_proposals: int,
 ) -> dict[str, Tensor]:
-    """``k`` proposals per sample from the dense head's output: ``reference_points`` (B, k, 3) in [0, 1]
-    (pc_range-normalised, detached), ``labels`` (B, k) and ``scores`` (B, k) of the peaks, and
-    ``class_prior`` (B, k, num_classes): the peak's logit at its label, zero for the other classes; with
-    heading channels also ``heading_prior`` (B, k, 2): (sin, cos) of the lidar-frame yaw they predict at the
-    peak (their ray-relative angle plus the azimuth of the lifted point)."""
+    """``num_proposals`` (P) proposals per sample from the dense head's output: ``reference_points``
+    (B, P, 3) in [0, 1] (pc_range-normalised, detached), ``labels`` (B, P) and ``scores`` (B, P) of the
+    peaks, and ``class_prior`` (B, P, num_classes): the peak's logit at its label, zero elsewhere."""
     if tuple(lidar2img.shape[:2]) != tuple(dense_logits.shape[:2]):
         raise ValueError(
             f"lidar2img: expected (B, N) = {tuple(dense_logits.shape[:2])} as dense_logits, "
             f"got {tuple(lidar2img.shape)}"
         )
     with torch.autocast(dense_logits.device.type, enabled=False):  # geometry in full precision
-        peaks = heatmap_peaks(dense_logits, num_classes, k)
+        peaks = heatmap_peaks(dense_logits, num_classes, num_proposals)
         points = lift_peaks(peaks, lidar2img, image_size, dense_logits.shape[-2:], pc_range)
     # The prior is the peak's own class logit only: with every class's logit of the pixel, a car peak and
     # a truck peak on the same object would both enter decoding as equally scored cars (duplicates).
     labels = peaks["labels"]
     own = peaks["class_logits"].gather(2, labels[..., None])
     prior = torch.zeros_like(peaks["class_logits"]).scatter_(2, labels[..., None], own)
-    out = {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}
-    if "heading" in peaks:
-        xyz = range_to_metres(points, pc_range)
-        yaw = torch.atan2(peaks["heading"][..., 0], peaks["heading"][..., 1]) + torch.atan2(
-            xyz[..., 1], xyz[..., 0]
-        )
-        out["heading_prior"] = torch.stack((yaw.sin(), yaw.cos()), dim=-1)
-    return out
+    return {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}

@@ -14,7 +14,7 @@ import math
 from fractions import Fraction
 
 import numpy as np
-import op_problems as op  # tests/ is on sys.path (pytest rootdir-relative import)
+import op_problems as op  # this folder is on sys.path (pytest's default "prepend" import mode)
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings

@@ -21,7 +21,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-import op_problems as op  # tests/ is on sys.path (pytest rootdir-relative import)
+import op_problems as op  # this folder is on sys.path (pytest's default "prepend" import mode)
 import pytest
 import torch
 from test_ops import assert_forward_close, evaluate

@@ -3,7 +3,7 @@
 Random shapes (B, Q = 0, 1x1 maps, C not a multiple of the vector width, ...), random and degenerate rigs
 (points exactly at depth == eps, exactly on the image border, at +-1e30 / 1e37, NaN / inf in points and
 matrices), every feature layout, non-contiguous points / matrices / weights, float32 and float64: forward,
-mask and all gradients must agree with ``detr3d_ops.reference`` (tolerances of tests/test_ops.py) and, in
+mask and all gradients must agree with ``detr3d_ops.reference`` (tolerances of tests/ops/test_ops.py) and, in
 float64, with the scalar oracle ``op_problems.numpy_sampling``; nothing may crash.
 
 The example count comes from the hypothesis profile (tests/conftest.py): "ci" by default,
@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import op_problems as op  # tests/ is on sys.path (pytest rootdir-relative import)
+import op_problems as op  # this folder is on sys.path (pytest's default "prepend" import mode)
 import torch
 from hypothesis import given, note
 from hypothesis import strategies as st

@@ -15,8 +15,8 @@ import torch
 from training_checks import assert_same_moments, assert_same_training, read_log  # tests/ is on sys.path
 
 from detr3d.datasets.synthetic import SyntheticNuScenes
-from detr3d.engine import _SampleStream
 from detr3d.training import distributed
+from detr3d.training.stream import SampleStream
 
 TINY = ["--image-scale", "0.04", "--layers", "2", "--queries", "30", "--depth", "18", "--embed-dims", "32"]
 NUM_SAMPLES = 3  # the first step's two samples have 20 and 19 boxes: a per-rank normaliser would show
@@ -28,7 +28,7 @@ STEPS = 3
 # per tensor, 1.4% overall; samples assigned to the wrong rank give ~80%).
 
 
-def _take(stream: _SampleStream, count: int) -> list[int]:
+def _take(stream: SampleStream, count: int) -> list[int]:
     it = iter(stream)
     return [next(it) for _ in range(count)]
 
@@ -37,10 +37,10 @@ def _take(stream: _SampleStream, count: int) -> list[int]:
 def test_sample_stream_ranks_together_give_the_combined_batches(world_size, batch_size, start):
     steps = 9  # crosses an epoch boundary of the 10-sample dataset
     combined = _take(
-        _SampleStream(10, 5, start, 0, 1, batch_size * world_size), steps * batch_size * world_size
+        SampleStream(10, 5, start, 0, 1, batch_size * world_size), steps * batch_size * world_size
     )
     per_rank = [
-        _take(_SampleStream(10, 5, start, r, world_size, batch_size), steps * batch_size)
+        _take(SampleStream(10, 5, start, r, world_size, batch_size), steps * batch_size)
         for r in range(world_size)
     ]
     for s in range(steps):
@@ -51,7 +51,7 @@ def test_sample_stream_ranks_together_give_the_combined_batches(world_size, batc
 
 def test_sample_stream_rejects_a_bad_rank():
     with pytest.raises(ValueError, match="rank"):
-        _SampleStream(10, 0, 0, 2, 2, 1)
+        SampleStream(10, 0, 0, 2, 2, 1)
 
 
 def test_single_process_context_and_reductions_are_identities():
@@ -139,7 +139,7 @@ def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
     # are nearly scale-free.
     root, _ = runs
     dataset = SyntheticNuScenes("train", num_samples=NUM_SAMPLES, image_scale=0.04)
-    first = _take(_SampleStream(NUM_SAMPLES, 0, 0), 2)
+    first = _take(SampleStream(NUM_SAMPLES, 0, 0), 2)
     assert len({len(dataset[i]["gt_labels"]) for i in first}) == 2  # else the normaliser is not tested
     ddp, single = (torch.load(root / f"{n}_step1.pth", weights_only=True) for n in ("ddp", "single"))
     assert ddp["step"] == single["step"] == 1 and ddp["samples_seen"] == single["samples_seen"] == 2
@@ -177,7 +177,7 @@ def test_non_train_commands_refuse_torchrun(monkeypatch, capsys):
 
 def _initial_state() -> dict[str, torch.Tensor]:
     from detr3d.config import load_config
-    from detr3d.engine import build_model
+    from detr3d.models import build_model
 
     conf = load_config("demo", EXACT[1::2])
     cfg = dataclasses.replace(conf.model, depth=18, num_queries=30, num_layers=2, embed_dims=32)

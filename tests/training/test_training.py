@@ -9,31 +9,24 @@ import math
 import numpy as np
 import pytest
 import torch
+from demo_config import demo_model  # tests/ is on sys.path
 from torch import nn
 from training_checks import assert_same_moments, assert_same_training  # tests/ is on sys.path
 
-from detr3d import engine
+from detr3d.config import TrainConfig
 from detr3d.datasets.sample import collate
 from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.datasets.transforms import GridMask, PhotoMetricDistortion, TrainAugmentation
-from detr3d.engine import (
-    ModelConfig,
-    NonFiniteLossError,
-    TrainConfig,
-    build_model,
-    build_optimizer,
-    build_scheduler,
-    cameras_seeing,
-    ground_truth,
-    load_checkpoint,
-    lr_at,
-    predict,
-    save_checkpoint,
-    train,
-)
+from detr3d.evaluation.inference import cameras_seeing, ground_truth, predict
+from detr3d.models import build_model
 from detr3d.models.backbone import ResNet
+from detr3d.training import checkpoint
+from detr3d.training.checkpoint import load_checkpoint, save_checkpoint
+from detr3d.training.loop import train
+from detr3d.training.optim import build_optimizer, build_scheduler, lr_at
+from detr3d.training.step import NonFiniteLossError
 
-TINY = ModelConfig.cpu_demo(num_queries=20, num_layers=2, embed_dims=32)
+TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32)
 SCALE = 0.04  # 64 x 36 images, padded to 64 x 64
 
 
@@ -113,14 +106,14 @@ def test_optimizer_groups_backbone_at_tenth_and_only_trainable():
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = tmp_path / "last.pth"
-    good = {"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}
+    good = {"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}
     save_checkpoint(good, path)
 
     def crash(payload, f):
         f.write(b"PK\x03\x04 half a zip")  # part of the new file reaches the disk, then the process dies
         raise OSError("simulated crash during write")
 
-    monkeypatch.setattr(engine, "_write_payload", crash)
+    monkeypatch.setattr(checkpoint, "_write_payload", crash)
     with pytest.raises(OSError, match="simulated crash"):
         save_checkpoint({**good, "step": 2, "model": {"w": torch.zeros(3)}}, path)
     loaded = load_checkpoint(path)
@@ -129,15 +122,15 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
 
 def test_load_checkpoint_errors_name_the_file(tmp_path):
-    with pytest.raises(engine.CheckpointError, match="missing.pth"):
+    with pytest.raises(checkpoint.CheckpointError, match="missing.pth"):
         load_checkpoint(tmp_path / "missing.pth")
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"\x00garbage")
-    with pytest.raises(engine.CheckpointError, match="bad.pth"):
+    with pytest.raises(checkpoint.CheckpointError, match="bad.pth"):
         load_checkpoint(bad)
     other = tmp_path / "other.pth"
     torch.save({"weights": torch.ones(1)}, other)
-    with pytest.raises(engine.CheckpointError, match="not a detr3d"):
+    with pytest.raises(checkpoint.CheckpointError, match="not a detr3d"):
         load_checkpoint(other)
 
 

@@ -7,7 +7,7 @@ dataset (boxes, velocities, lidar2img, images); submission writing; the official
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -32,20 +32,19 @@ from detr3d.evaluation.devkit import (
     write_submission,
 )
 from detr3d.evaluation.metric import evaluate
-from detr3d.nuscenes_cli import COMMANDS, add_subcommands
-
-nuscenes = pytest.importorskip("nuscenes")  # in the test extra: these tests run in CI
-from nuscenes import NuScenes  # noqa: E402
-from nuscenes.eval.detection.utils import category_to_detection_name  # noqa: E402
-from nuscenes.utils import splits  # noqa: E402
-from nuscenes.utils.data_classes import LidarPointCloud  # noqa: E402
 
 SAMPLES_PER_SCENE = 4
 SCALE = 0.14
 
 
+def _needs_devkit() -> None:
+    """Skip the calling test without nuscenes-devkit (in the test extra: these tests run in CI)."""
+    pytest.importorskip("nuscenes")
+
+
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
+    _needs_devkit()
     path = tmp_path_factory.mktemp("nuscenes")
     export_nuscenes(path, "v1.0-mini", train_scenes=2, val_scenes=2, samples_per_scene=SAMPLES_PER_SCENE)
     return path
@@ -53,6 +52,8 @@ def root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def nusc(root):
+    from nuscenes import NuScenes
+
     return NuScenes("v1.0-mini", str(root), verbose=False)
 
 
@@ -70,6 +71,10 @@ def synthetic():
 
 
 def test_export_is_a_nuscenes_root(root, nusc):
+    from nuscenes.eval.detection.utils import category_to_detection_name
+    from nuscenes.utils import splits
+    from nuscenes.utils.data_classes import LidarPointCloud
+
     assert len(nusc.scene) == 4 and len(nusc.sample) == 4 * SAMPLES_PER_SCENE
     names = [s["name"] for s in nusc.scene]
     assert names == splits.mini_train[:2] + splits.mini_val[:2]
@@ -118,6 +123,10 @@ def test_export_is_a_nuscenes_root(root, nusc):
 
 
 def test_export_test_version_has_no_annotations(tmp_path):
+    _needs_devkit()
+    from nuscenes import NuScenes
+    from nuscenes.utils import splits
+
     export_nuscenes(tmp_path, "v1.0-test", val_scenes=1, samples_per_scene=2)
     nusc = NuScenes("v1.0-test", str(tmp_path), verbose=False)
     assert [s["name"] for s in nusc.scene] == splits.test[:1] and nusc.sample_annotation == []
@@ -132,6 +141,8 @@ def test_export_test_version_has_no_annotations(tmp_path):
 
 
 def test_sample_contract(root, nusc, synthetic):
+    from nuscenes.utils import splits
+
     ds = NuScenesDataset(root, "v1.0-mini", "mini_val", nusc=nusc)
     assert len(ds) == 2 * SAMPLES_PER_SCENE
     s = ds[0]
@@ -213,6 +224,8 @@ def test_velocity_nan_only_without_neighbours(root, nusc):
 
 
 def test_filters_resize_normalisation_and_splits(root, nusc):
+    from nuscenes.utils import splits
+
     full = NuScenesDataset(root, "v1.0-mini", "mini_train", nusc=nusc, keep_empty_boxes=True, pc_range=None)
     kept = NuScenesDataset(root, "v1.0-mini", "mini_train", nusc=nusc)
     n_full = n_kept = 0
@@ -357,17 +370,18 @@ def test_submission_file(root, nusc, tmp_path):
 # ---------------------------------------------------------------------------------------- devkit missing
 
 
-def test_missing_devkit_message(monkeypatch, root, tmp_path):
+def test_missing_devkit_message(monkeypatch, tmp_path):
+    """Runs with or without the devkit: every entry point names the extra before touching any file."""
     for name in list(sys.modules):
         if name == "nuscenes" or name.startswith("nuscenes."):
             monkeypatch.setitem(sys.modules, name, None)
     monkeypatch.setitem(sys.modules, "nuscenes", None)
     hint = 'pip install "detr3d[nuscenes]"'
     with pytest.raises(ImportError, match=r'pip install "detr3d\[nuscenes\]"') as info:
-        NuScenesDataset(root, "v1.0-mini", "mini_val")
+        NuScenesDataset(tmp_path, "v1.0-mini", "mini_val")
     assert "nuscenes-devkit" in str(info.value)
     with pytest.raises(ImportError, match=hint.replace("[", r"\[").replace("]", r"\]")):
-        run_official_eval(root, "v1.0-mini", "mini_val", tmp_path / "r.json", tmp_path)
+        run_official_eval(tmp_path, "v1.0-mini", "mini_val", tmp_path / "r.json", tmp_path)
     with pytest.raises(ImportError, match=r"detr3d\[nuscenes\]"):
         export_nuscenes(tmp_path / "x")
 
@@ -375,46 +389,45 @@ def test_missing_devkit_message(monkeypatch, root, tmp_path):
 # ------------------------------------------------------------------------------------------------- CLI
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="detr3d")
-    add_subcommands(parser.add_subparsers(dest="command", required=True))
-    return parser
-
-
 def test_cli_prepare_and_official_eval(root, nusc, tmp_path, capsys):
+    from nuscenes import NuScenes
+
+    from detr3d.cli import main
+
     out = tmp_path / "nus"
-    args = _parser().parse_args(
-        ["prepare-synthetic-nuscenes", "--root", str(out), "--train-scenes", "1", "--val-scenes", "1",
-         "--samples-per-scene", "2"]
-    )  # fmt: skip
-    assert COMMANDS[args.command](args) == 0
+    prepare = ["prepare-synthetic-nuscenes", "--root", str(out), "--train-scenes", "1", "--val-scenes", "1",
+               "--samples-per-scene", "2"]  # fmt: skip
+    assert main(prepare) == 0
     assert len(NuScenes("v1.0-mini", str(out), verbose=False).sample) == 4
-    assert COMMANDS[args.command](args) == 2  # exists: refused without --overwrite
+    assert main(prepare) == 2  # exists: refused without --overwrite
     assert "overwrite" in capsys.readouterr().err
 
     ds = NuScenesDataset(root, "v1.0-mini", "mini_val", nusc=nusc)
     path = write_submission(
         _perturbed_predictions(ds, 4, False), tmp_path / "res.json", sample_tokens=ds.sample_tokens
     )
-    args = _parser().parse_args(
+    assert main(
         ["nuscenes-eval", "--root", str(root), "--split", "mini_val", "--results", str(path),
          "--out-dir", str(tmp_path / "ev")]
-    )  # fmt: skip
-    assert COMMANDS[args.command](args) == 0
+    ) == 0  # fmt: skip
     text = capsys.readouterr().out
     assert "NDS" in text and (tmp_path / "ev" / "metrics_summary.json").is_file()
 
 
 def test_model_predictions_make_a_valid_submission(root, nusc, tmp_path):
-    """engine.predict(frame="global") on the nuScenes loader -> write_submission -> the devkit's loader."""
+    """predict(frame="global") on the nuScenes loader -> write_submission -> the devkit's loader."""
     from nuscenes.eval.common.loaders import load_prediction
     from nuscenes.eval.detection.data_classes import DetectionBox
+    from nuscenes.utils import splits
 
-    from detr3d.engine import ModelConfig, build_model, predict
+    from detr3d.config import load_config
+    from detr3d.evaluation.inference import predict
+    from detr3d.models.detector import build_model
 
     ds = NuScenesDataset(root, "v1.0-mini", [splits.mini_val[0]], nusc=nusc)
     torch.manual_seed(0)
-    model = build_model(ModelConfig.cpu_demo(num_queries=20, num_layers=1, embed_dims=32)).eval()
+    config = dataclasses.replace(load_config("demo").model, num_queries=20, num_layers=1, embed_dims=32)
+    model = build_model(config).eval()
     results = predict(model, ds, frame="global", max_num=30)
     path = write_submission(results, tmp_path / "results.json", sample_tokens=ds.sample_tokens)
     boxes, meta = load_prediction(str(path), 500, DetectionBox)

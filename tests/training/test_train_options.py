@@ -10,16 +10,20 @@ import sys
 import time
 import types
 
-import op_problems as op  # tests/ is on sys.path (pytest rootdir-relative import)
 import pytest
 import torch
+from demo_config import demo_model  # tests/ is on sys.path
+from ops import op_problems as op  # tests/ is on sys.path (pyproject: pythonpath)
 from training_checks import read_log  # tests/ is on sys.path
 
 import detr3d_ops
+from detr3d.config import TrainConfig
 from detr3d.datasets.synthetic import SyntheticNuScenes
-from detr3d.engine import ModelConfig, TrainConfig, build_model, lr_at, train
+from detr3d.models import build_model
+from detr3d.training.loop import train
+from detr3d.training.optim import lr_at
 
-TINY = ModelConfig.cpu_demo(num_queries=20, num_layers=2, embed_dims=32)
+TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32)
 
 
 @pytest.fixture(autouse=True)

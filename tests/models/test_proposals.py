@@ -8,11 +8,12 @@ import math
 
 import pytest
 import torch
+from demo_config import demo_model  # tests/ is on sys.path
 from pinhole_camera import FEATURE, IMAGE, pinhole_lidar2img  # tests/ is on sys.path
 
 from detr3d.boxes import PC_RANGE
 from detr3d.datasets.synthetic import SyntheticNuScenes
-from detr3d.engine import ModelConfig, build_model
+from detr3d.models import build_model
 from detr3d.models.dense_head import centre_heatmap_targets
 from detr3d.models.head import Detr3DHead
 from detr3d.models.proposals import dense_proposals, heatmap_peaks, lift_peaks
@@ -32,7 +33,7 @@ def test_peaks_are_the_strongest_local_maxima_with_their_class_camera_pixel_and_
     logits[0, 0, 3, 0, 0] = 1.0  # a corner peak
     logits[0, 1, 3, 0, 0] = 0.0  # same pixel, another camera: a peak of its own
     logits[1, 1, 0, 7, 15] = 2.0
-    peaks = heatmap_peaks(logits, num_classes=4, k=3)
+    peaks = heatmap_peaks(logits, num_classes=4, num_proposals=3)
     assert peaks["labels"][0].tolist() == [1, 3, 3]
     assert peaks["cams"][0].tolist() == [2, 0, 1]
     assert peaks["rows"][0].tolist() == [5, 0, 0] and peaks["cols"][0].tolist() == [7, 0, 0]
@@ -51,12 +52,12 @@ def test_peaks_are_the_strongest_local_maxima_with_their_class_camera_pixel_and_
 def test_peaks_fill_in_with_the_next_best_pixels_when_there_are_too_few():
     logits = _logits(1, 1, 1, size=(1, 3))
     logits[0, 0, 0, 0] = torch.tensor([0.0, 1.0, 0.5])  # one local maximum
-    peaks = heatmap_peaks(logits, num_classes=1, k=3)
+    peaks = heatmap_peaks(logits, num_classes=1, num_proposals=3)
     assert peaks["cols"][0].tolist() == [1, 2, 0]  # the peak, then the rest by score
-    with pytest.raises(ValueError, match="k: expected 1 .. 3"):
-        heatmap_peaks(logits, num_classes=1, k=4)
+    with pytest.raises(ValueError, match="num_proposals: expected 1 .. 3"):
+        heatmap_peaks(logits, num_classes=1, num_proposals=4)
     with pytest.raises(ValueError, match="dense_logits: expected"):
-        heatmap_peaks(logits, num_classes=2, k=1)
+        heatmap_peaks(logits, num_classes=2, num_proposals=1)
 
 
 def test_peaks_do_not_depend_on_the_memory_format():
@@ -93,7 +94,7 @@ def test_the_heatmap_targets_round_trip_to_the_box_centres_on_the_real_rig():
     sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.14)[0]
     lidar2img, size = sample["lidar2img"][None].double(), sample["image_size"]
     feature = (size[0] // 8, size[1] // 8)
-    heatmap, depth, depth_weight, _ = centre_heatmap_targets(
+    heatmap, depth, depth_weight = centre_heatmap_targets(
         [sample["gt_boxes"].double()], [sample["gt_labels"]], lidar2img, size, feature
     )
     logits = torch.cat((torch.logit(heatmap.clamp(1e-4, 1 - 1e-4)), depth[:, :, None]), dim=2)
@@ -184,63 +185,6 @@ def test_the_class_prior_is_added_to_the_proposal_queries_only():
         head(feats, lidar2img, (64, 96), {**proposals, "class_prior": prior[..., :9]})
 
 
-def test_the_heading_prior_is_added_to_the_proposals_yaw_entries_only():
-    head, feats, lidar2img, proposals = _head_with_three_proposals()
-    prior = torch.randn(1, 3, 2, requires_grad=True)
-    plain = head(feats, lidar2img, (64, 96), proposals)
-    with_prior = head(feats, lidar2img, (64, 96), {**proposals, "heading_prior": prior})
-    for a, b in zip(plain, with_prior, strict=True):
-        assert torch.equal(a["cls_logits"], b["cls_logits"])
-        difference = b["box_code"] - a["box_code"]
-        torch.testing.assert_close(difference[:, 5:, 6:8], prior.detach())
-        assert (
-            difference[:, :5].abs().max() == 0 and difference[..., [0, 1, 2, 3, 4, 5, 8, 9]].abs().max() == 0
-        )
-    with_prior[-1]["box_code"].sum().backward()
-    assert prior.grad is None
-    with pytest.raises(ValueError, match=r"heading_prior'\]: expected shape \(1, 3, 2\)"):
-        head(feats, lidar2img, (64, 96), {**proposals, "heading_prior": prior[:, :2]})
-
-
-def test_proposals_turn_the_dense_heading_into_a_lidar_frame_yaw():
-    # Camera looking along lidar +x (u right = -y, v down = -z): a peak right of the image centre lies at
-    # azimuth atan2(y, x) < 0; a ray-relative heading of +90 degrees there is yaw 90 degrees + azimuth.
-    logits = torch.full((1, 1, 13, *FEATURE), -8.0)
-    logits[0, 0, 10] = math.log(20.0)
-    relative = math.pi / 2
-    logits[0, 0, 11], logits[0, 0, 12] = 3.0 * math.sin(relative), 3.0 * math.cos(relative)  # any scale
-    logits[0, 0, 2, 3, 11] = 4.0  # one peak of class 2 at row 3, col 11
-    lidar2img = pinhole_lidar2img()
-    out = dense_proposals(logits, lidar2img, IMAGE, PC_RANGE, 10, 1)
-    lo, hi = torch.tensor(PC_RANGE[:3]), torch.tensor(PC_RANGE[3:])
-    x, y, _ = (out["reference_points"][0, 0] * (hi - lo) + lo).tolist()
-    assert y < 0
-    yaw = relative + math.atan2(y, x)
-    expected = torch.tensor([math.sin(yaw), math.cos(yaw)], dtype=torch.float64)
-    torch.testing.assert_close(out["heading_prior"][0, 0], expected)
-    assert "heading_prior" not in dense_proposals(logits[:, :, :11], lidar2img, IMAGE, PC_RANGE, 10, 1)
-
-
-def test_model_with_dense_heading_starts_its_proposals_at_the_dense_heading():
-    cfg = ModelConfig.cpu_demo(
-        num_queries=4, num_layers=1, embed_dims=32, proposal_queries=5, dense_heading=True
-    )
-    model = build_model(cfg).eval()
-    sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.06)[0]
-    images, lidar2img = sample["images"][None], sample["lidar2img"][None]
-    with torch.no_grad():
-        feats = model.extract_features(images)
-        dense = model.dense_head(feats)
-        proposals = dense_proposals(dense, lidar2img, sample["image_size"], PC_RANGE, 10, 5)
-        prior = proposals.pop("heading_prior")
-        out = model(images, lidar2img, sample["image_size"])
-        plain = model.head(feats, lidar2img, sample["image_size"], proposals)
-    assert dense.shape[2] == 13
-    torch.testing.assert_close(out[-1]["box_code"][:, 4:, 6:8] - plain[-1]["box_code"][:, 4:, 6:8], prior)
-    with pytest.raises(ValueError, match="dense_heading: needs dense_head"):
-        ModelConfig.cpu_demo(dense_heading=True, dense_head=False, proposal_queries=0)
-
-
 def test_peaks_carry_every_class_logit_of_their_pixel():
     logits = torch.randn(2, 3, 11, 6, 7)
     peaks = heatmap_peaks(logits, 10, 4)
@@ -265,7 +209,7 @@ def test_the_proposals_class_prior_is_the_peaks_own_class_only():
 
 
 def test_model_with_proposal_queries_uses_the_dense_head_in_every_mode():
-    cfg = ModelConfig.cpu_demo(num_queries=10, num_layers=2, embed_dims=32, proposal_queries=6)
+    cfg = demo_model(num_queries=10, num_layers=2, embed_dims=32, num_proposals=6)
     model = build_model(cfg)
     sample = SyntheticNuScenes("train", num_samples=1, image_scale=0.06)[0]
     images, lidar2img = sample["images"][None], sample["lidar2img"][None]
@@ -285,23 +229,21 @@ def test_model_with_proposal_queries_uses_the_dense_head_in_every_mode():
 
 
 def test_too_many_proposals_for_tiny_images_is_a_clear_error():
-    model = build_model(
-        ModelConfig.cpu_demo(num_queries=4, num_layers=1, embed_dims=32, proposal_queries=500)
-    )
+    model = build_model(demo_model(num_queries=4, num_layers=1, embed_dims=32, num_proposals=500))
     images = torch.zeros(1, 6, 3, 16, 32)  # stride-8 map of 2x4 pixels: 6 x 10 x 8 = 480 candidates
     lidar2img = torch.eye(4).expand(1, 6, 4, 4).clone()
-    with pytest.raises(ValueError, match=r"proposal_queries=500: .* only 480 candidates"):
+    with pytest.raises(ValueError, match=r"num_proposals: expected 1 \.\. 480 .* got 500"):
         model(images, lidar2img)
 
 
 @pytest.mark.parametrize(
     "overrides,message",
     [
-        ({"proposal_queries": 5, "dense_head": False}, "proposal_queries: needs dense_head"),
-        ({"proposal_queries": -1}, "proposal_queries: expected a non-negative int"),
-        ({"proposal_queries": True}, "proposal_queries: expected a non-negative int"),
+        ({"num_proposals": 5, "dense_head": False}, "num_proposals: needs dense_head"),
+        ({"num_proposals": -1}, "num_proposals: expected a non-negative int"),
+        ({"num_proposals": True}, "num_proposals: expected a non-negative int"),
     ],
 )
 def test_config_rejects_bad_proposal_settings(overrides, message):
     with pytest.raises(ValueError, match=message):
-        ModelConfig.cpu_demo(**overrides)
+        demo_model(**overrides)

@@ -19,12 +19,9 @@ from pathlib import Path
 import pytest
 import torch
 
-pytest.importorskip("nuscenes")
-pytest.importorskip("PIL")
-
-from detr3d import engine  # noqa: E402
-from detr3d.datasets.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes  # noqa: E402
-from detr3d.datasets.synthetic import export_nuscenes  # noqa: E402
+from detr3d.datasets.export import export_nuscenes
+from detr3d.datasets.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes
+from detr3d.training import checkpoint
 
 VERSION = "v1.0-mini"
 SPLIT = "all"
@@ -32,6 +29,8 @@ SPLIT = "all"
 
 @pytest.fixture(scope="module")
 def clean_root(tmp_path_factory):
+    pytest.importorskip("nuscenes")  # only the dataset tests need the devkit and Pillow
+    pytest.importorskip("PIL")
     path = tmp_path_factory.mktemp("nuscenes_clean")
     export_nuscenes(path, VERSION, train_scenes=1, val_scenes=1, samples_per_scene=2)
     return path
@@ -151,18 +150,18 @@ _KILLED_WRITER = textwrap.dedent(
     """
     import os, signal, sys
     import torch
-    from detr3d import engine
+    from detr3d.training import checkpoint
 
     path = sys.argv[1]
-    engine.save_checkpoint({"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}, path)
+    checkpoint.save_checkpoint({"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}, path)
 
     def killed(payload, f):
         f.write(b"PK\\x03\\x04" + b"half a checkpoint" * 1000)
         f.flush()
         os.kill(os.getpid(), signal.SIGKILL)  # no exception handler, no cleanup: the process just dies
 
-    engine._write_payload = killed
-    engine.save_checkpoint({"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.zeros(3)}, "step": 2}, path)
+    checkpoint._write_payload = killed
+    checkpoint.save_checkpoint({"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.zeros(3)}, "step": 2}, path)
     """
 )
 
@@ -175,22 +174,22 @@ def test_checkpoint_write_killed_half_way_keeps_the_last_good_checkpoint(tmp_pat
         [sys.executable, "-c", _KILLED_WRITER, str(path)], capture_output=True, timeout=120
     )
     assert result.returncode == -9, result.stderr.decode()
-    loaded = engine.load_checkpoint(path)
+    loaded = checkpoint.load_checkpoint(path)
     assert loaded["step"] == 1 and torch.equal(loaded["model"]["w"], torch.ones(3))
     leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pth"]
     assert len(leftovers) == 1 and leftovers[0].name.startswith(".last.pth.tmp-")
-    with pytest.raises(engine.CheckpointError, match=re.escape(leftovers[0].name)):
-        engine.load_checkpoint(leftovers[0])  # the partial file is not a checkpoint
-    engine.save_checkpoint(
-        {"format": engine.CHECKPOINT_FORMAT, "model": {"w": torch.full((3,), 2.0)}, "step": 3}, path
+    with pytest.raises(checkpoint.CheckpointError, match=re.escape(leftovers[0].name)):
+        checkpoint.load_checkpoint(leftovers[0])  # the partial file is not a checkpoint
+    checkpoint.save_checkpoint(
+        {"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.full((3,), 2.0)}, "step": 3}, path
     )
-    assert engine.load_checkpoint(path)["step"] == 3
+    assert checkpoint.load_checkpoint(path)["step"] == 3
 
 
 def test_every_torch_load_is_weights_only():
     """torch.load unpickles arbitrary code unless weights_only=True: every call in the package must pass it
     (the convert command's --unsafe-load is the one, opt-in, exception: weights_only=not unsafe)."""
-    package = Path(engine.__file__).resolve().parent
+    package = Path(checkpoint.__file__).resolve().parents[1]
     calls = []
     for source in sorted(package.rglob("*.py")):
         text = source.read_text(encoding="utf-8")
@@ -208,12 +207,12 @@ def test_every_torch_load_is_weights_only():
 
 def test_unsafe_load_is_opt_in(tmp_path):
     """A checkpoint holding an arbitrary pickled object is refused without --unsafe-load."""
-    from detr3d import nuscenes_cli
+    from detr3d.cli import _load_foreign
 
     path = tmp_path / "evil.pth"
     torch.save({"state_dict": {"w": torch.ones(1)}, "meta": _Pickled()}, path)
     with pytest.raises(Exception, match="unsafe-load"):
-        nuscenes_cli._load_source(str(path), unsafe=False)
+        _load_foreign(str(path), unsafe=False)
 
 
 class _Pickled:
@@ -221,10 +220,11 @@ class _Pickled:
 
 
 def test_skip_bad_samples_is_a_command_line_flag(root):
-    from detr3d import nuscenes_cli
-    from detr3d.cli import _parser
+    from detr3d.cli import _overrides, _parser
+    from detr3d.config import load_config
+    from detr3d.datasets.build import build_dataset
 
-    base = ["train", "--data", "nuscenes", "--root", str(root), "--version", VERSION]
+    base = ["train", "--data", "nuscenes", "--root", str(root), "--version", VERSION, "--split", SPLIT]
     for flags, expected in (([], False), (["--skip-bad-samples"], True)):
-        args = _parser().parse_args([*base, *flags])
-        assert nuscenes_cli.dataset_from_args(args, SPLIT).skip_bad_samples is expected
+        config = load_config("demo", _overrides(_parser().parse_args([*base, *flags])))
+        assert build_dataset(config.data).skip_bad_samples is expected

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from functools import cache
 from importlib import resources
 
@@ -20,6 +22,7 @@ from detr3d.datasets.synthetic import (
     PC_RANGE,
     SyntheticNuScenes,
 )
+from detr3d.geometry import lidar_to_global, quaternion_to_matrix
 
 CAMS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 MEAN_SIZE = {  # nuScenes mean (w, l, h)
@@ -101,13 +104,13 @@ def test_rig_loads_from_package_and_quaternions_match_scipy() -> None:
     for name, entry in rig["sensors"].items():
         w, x, y, z = entry["rotation"]
         expected = Rotation.from_quat([x, y, z, w]).as_matrix()
-        mat = rig_mod.quaternion_to_matrix(entry["rotation"])
+        mat = quaternion_to_matrix(entry["rotation"])
         np.testing.assert_allclose(mat, expected, atol=1e-12, err_msg=name)
         np.testing.assert_allclose(mat @ mat.T, np.eye(3), atol=1e-12)
         pose = rig_mod.sensor_to_ego(name)
         np.testing.assert_allclose(pose[:3, 3], entry["translation"])
-    with pytest.raises(ValueError, match="q_wxyz"):
-        rig_mod.quaternion_to_matrix([0.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="q: expected a finite non-zero quaternion"):
+        rig_mod.sensor_to_ego({"rotation": [0.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]})
     with pytest.raises(ValueError, match="sensor"):
         rig_mod.sensor_to_ego("CAM_NOWHERE")
 
@@ -233,6 +236,17 @@ def test_validation_names_the_argument() -> None:
     with pytest.raises(IndexError):  # also an IndexError, so the sequence protocol stops iterating
         ds.render_sample(60)
     assert len(list(SyntheticNuScenes(num_samples=2, image_scale=0.05))) == 2
+
+
+def test_the_dataset_does_not_import_the_export() -> None:
+    """No import cycle: export builds on the dataset, never the reverse (each imports cleanly first)."""
+    code = (
+        "import sys, detr3d.datasets.synthetic as s; "
+        "assert 'detr3d.datasets.export' not in sys.modules and not hasattr(s, 'export_nuscenes'); "
+        "import detr3d.datasets.export"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", "import detr3d.datasets.export"], check=True)
 
 
 # ---------------------------------------------------------------------------------------- determinism
@@ -381,10 +395,6 @@ def test_front_face_is_lighter_than_back_face() -> None:
 # ----------------------------------------------------------------------------------------- motion, labels
 
 
-def lidar2global(meta: dict) -> np.ndarray:
-    return meta["ego2global"] @ meta["lidar2ego"]
-
-
 def test_velocity_matches_displacement_in_the_global_frame() -> None:
     ds = dataset()
     moving = static = 0
@@ -393,7 +403,7 @@ def test_velocity_matches_displacement_in_the_global_frame() -> None:
         assert a["meta"]["scene_token"] == b["meta"]["scene_token"]
         assert b["meta"]["timestamp"] - a["meta"]["timestamp"] == 500_000
         ida, idb = list(a["meta"]["instance_ids"]), list(b["meta"]["instance_ids"])
-        ta, tb = lidar2global(a["meta"]), lidar2global(b["meta"])
+        ta, tb = lidar_to_global(a["meta"]), lidar_to_global(b["meta"])
         for row_a, inst in enumerate(ida):
             if inst not in idb:
                 continue

@@ -52,10 +52,10 @@ def _perturb(module: torch.nn.Module, gen: torch.Generator, scale: float = 0.1) 
 def _direct_cross_attention(attn: Detr3DCrossAttention, query, query_pos, feats, ref, lidar2img):
     """The original Detr3DCrossAtten written out: project, mask, grid_sample each level, weight, sum."""
     B, Q, C = query.shape
-    N, L, P = attn.num_cams, attn.num_levels, attn.num_points
+    N, L, P = attn.num_cams, attn.num_levels, 1
     q = query + query_pos
     weights = attn.attention_weights(q).view(B, Q, N, P, L).sigmoid()
-    points = attn.sampling_points(q, ref).reshape(B, Q, P, 3)
+    points = ref.reshape(B, Q, P, 3)
     lo, hi = points.new_tensor(PC_RANGE[:3]), points.new_tensor(PC_RANGE[3:])
     metric = points * (hi - lo) + lo
     homo = torch.cat((metric, torch.ones_like(metric[..., :1])), -1)  # (B, Q, P, 4)
@@ -83,10 +83,9 @@ def test_inverse_sigmoid():
     assert torch.allclose(edge, torch.tensor([-bound, -bound, bound, bound]), rtol=1e-4)
 
 
-@pytest.mark.parametrize("num_points", [1, 3])
-def test_cross_attention_matches_direct_computation(num_points):
+def test_cross_attention_matches_direct_computation():
     gen = torch.Generator().manual_seed(0)
-    attn = Detr3DCrossAttention(embed_dims=16, num_points=num_points).eval()
+    attn = Detr3DCrossAttention(embed_dims=16).eval()
     _perturb(attn, gen)
     B, Q = 2, 25
     query = torch.randn(B, Q, 16, generator=gen)
@@ -117,17 +116,6 @@ def test_attention_weights_start_at_one_half():
     for w in calls:
         assert w.shape == (1, 20, 6, 1, 4)
         assert torch.equal(w, torch.full_like(w, 0.5))
-
-
-def test_offset_pattern_starts_at_the_reference_point():
-    attn = Detr3DCrossAttention(embed_dims=16, num_points=4, point_radius=2.0)
-    ref = torch.rand(1, 5, 3)
-    points = attn.sampling_points(torch.randn(1, 5, 16), ref)
-    assert points.shape == (1, 5, 4, 3)
-    assert torch.allclose(points[:, :, 0], ref)
-    span = torch.tensor(PC_RANGE[3:]) - torch.tensor(PC_RANGE[:3])
-    radii = ((points[:, :, 1:] - ref[:, :, None]) * span).norm(dim=-1)
-    assert torch.allclose(radii, torch.full_like(radii, 2.0), atol=1e-5)
 
 
 def test_classification_bias_prior():
@@ -197,36 +185,6 @@ def test_refinement_rule_and_box_code():
             assert not nxt.requires_grad
 
 
-def test_ray_relative_heading_turns_the_regressed_angle_by_the_centre_azimuth():
-    gen = torch.Generator().manual_seed(8)
-    plain = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2).eval()
-    _perturb(plain, gen)
-    relative = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2, ray_relative_heading=True).eval()
-    relative.load_state_dict(plain.state_dict())
-    feats, lidar2img = _feats(gen, 16), _rig()
-    for a, b in zip(plain(feats, lidar2img, IMAGE_SIZE), relative(feats, lidar2img, IMAGE_SIZE), strict=True):
-        code, turned = a["box_code"].double(), b["box_code"].double()
-        # The centre, the sizes and the references do not change; yaw and velocity turn by the azimuth.
-        assert torch.equal(a["reference_points"], b["reference_points"])
-        assert torch.allclose(code[..., :6], turned[..., :6])
-        azimuth = torch.atan2(code[..., 1], code[..., 0])
-        yaw = torch.atan2(code[..., 6], code[..., 7]) + azimuth
-        assert torch.allclose(turned[..., 6], code[..., 6:8].norm(dim=-1) * yaw.sin(), atol=1e-5)
-        assert torch.allclose(turned[..., 7], code[..., 6:8].norm(dim=-1) * yaw.cos(), atol=1e-5)
-        heading = torch.atan2(code[..., 9], code[..., 8]) + azimuth
-        speed = code[..., 8:10].norm(dim=-1)
-        assert torch.allclose(turned[..., 8], speed * heading.cos(), atol=1e-5)
-        assert torch.allclose(turned[..., 9], speed * heading.sin(), atol=1e-5)
-    # A box due left of the ego (azimuth 90 deg) regressed as "seen head-on" (angle 0) faces +y.
-    rest = torch.tensor([[[0.0, 0.0, 1.0, 2.0, 0.0]]])
-    code, _ = relative._box_code(
-        torch.cat((torch.zeros(1, 1, 5), rest), -1), torch.tensor([[[0.5, 0.9, 0.5]]])
-    )
-    assert torch.allclose(code[0, 0, 6:], torch.tensor([1.0, 0.0, 0.0, 2.0]), atol=1e-6)
-    with pytest.raises(ValueError, match="ray_relative_heading: needs code_size >= 8"):
-        Detr3DHead(code_size=7, ray_relative_heading=True)
-
-
 def test_reference_points_are_detached_between_layers():
     gen = torch.Generator().manual_seed(5)
     head = Detr3DHead(num_queries=20, embed_dims=16, num_layers=2)
@@ -292,8 +250,6 @@ def test_argument_checks():
         head([f[:, :, :8] for f in feats], _rig(), IMAGE_SIZE)
     with pytest.raises(ValueError, match="lidar2img"):
         head(feats, _rig()[0], IMAGE_SIZE)
-    with pytest.raises(ValueError, match="num_points"):
-        Detr3DCrossAttention(num_points=0)
     with pytest.raises(ValueError, match="pc_range"):
         Detr3DHead(pc_range=(0, 0, 0, 1, 1))
     with pytest.raises(ValueError, match="num_heads"):

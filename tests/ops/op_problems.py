@@ -17,10 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-_RIG_CANDIDATES = (
-    Path(__file__).resolve().parents[1] / "detr3d" / "data" / "nuscenes_rig_n015.json",
-    Path("/work/shared/rig/nuscenes_rig_n015.json"),
-)
+# The packaged calibration file (data only: the rig is rebuilt below, not loaded by the package's code).
+RIG_JSON = Path(__file__).resolve().parents[2] / "detr3d" / "datasets" / "nuscenes_rig_n015.json"
 CAM_ORDER = (
     "CAM_FRONT",
     "CAM_FRONT_RIGHT",
@@ -116,10 +114,7 @@ class Problem:
 # The nuScenes rig
 # ---------------------------------------------------------------------------------------------------------
 def load_rig_json() -> dict:
-    for path in _RIG_CANDIDATES:
-        if path.exists():
-            return json.loads(path.read_text(encoding="utf-8"))
-    raise FileNotFoundError(f"nuscenes_rig_n015.json not found in {[str(p) for p in _RIG_CANDIDATES]}")
+    return json.loads(RIG_JSON.read_text(encoding="utf-8"))
 
 
 def quat_wxyz_to_matrix(q: Sequence[float]) -> np.ndarray:

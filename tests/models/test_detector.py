@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from detr3d.boxes import POST_CENTER_RANGE
+from detr3d.config import ModelConfig
 from detr3d.datasets.rig import camera_rig
 from detr3d.models.backbone import ResNet
-from detr3d.models.detector import Detr3D, build_detr3d
+from detr3d.models.detector import Detr3D, build_model
 from detr3d.models.head import Detr3DHead
 from detr3d.models.loss import SetCriterion
 from detr3d.models.neck import FPN
@@ -19,7 +20,9 @@ IMAGE_SIZE = (64, 96)
 
 def _tiny(channels_last: bool = False, **kwargs) -> Detr3D:
     torch.manual_seed(0)
-    return build_detr3d(depth=18, num_queries=30, num_layers=2, channels_last=channels_last, **kwargs)
+    model = build_model(ModelConfig(depth=18, num_queries=30, num_layers=2, **kwargs))
+    model.channels_last = channels_last
+    return model
 
 
 def _inputs(batch: int = 1, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,7 +33,7 @@ def _inputs(batch: int = 1, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def test_build_wires_backbone_neck_and_head():
-    model = build_detr3d(depth=50, num_queries=12, num_layers=1)
+    model = build_model(ModelConfig(depth=50, num_queries=12, num_layers=1))
     assert model.backbone.depth == 50 and model.backbone.out_indices == (0, 1, 2, 3)
     assert model.neck.in_channels == [256, 512, 1024, 2048]
     assert model.neck.start_level == 1 and model.neck.num_outs == 4

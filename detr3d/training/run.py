@@ -1,0 +1,86 @@
+"""A training run as a `Config` describes it: the dataset, the model, the schedule (fixed, from epochs, or
+fitted to a time budget), the resolved ``config.json``, then `train`. ``detr3d train`` and ``detr3d demo``
+are this function."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from detr3d.config import CONFIG_NAME, Config, load_config, save_config
+from detr3d.datasets.build import build_dataset
+from detr3d.datasets.transforms import TrainAugmentation
+from detr3d.models.detector import Detr3D, build_model
+from detr3d.training import distributed
+from detr3d.training.budget import seconds_per_step
+from detr3d.training.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint
+from detr3d.training.loop import train
+
+__all__ = ["resume_config", "run_training"]
+
+
+def resume_config(out: str | Path, overrides: list[str]) -> Config:
+    """The config of the run in ``out`` (its ``config.json``) with ``overrides`` applied, for ``--resume``;
+    the model must stay the checkpoint's."""
+    out = Path(out)
+    ckpt = load_checkpoint(out / CHECKPOINT_NAME)
+    if not (out / CONFIG_NAME).is_file():
+        raise CheckpointError(
+            f"run {str(out)!r}: has no {CONFIG_NAME} next to {CHECKPOINT_NAME}; cannot resume"
+        )
+    config = load_config(out / CONFIG_NAME, overrides)
+    if dataclasses.asdict(config.model) != ckpt.get("model_config"):
+        raise ValueError(
+            f"--resume: the model of {str(out / CHECKPOINT_NAME)!r} cannot change; drop the model.* overrides"
+        )
+    return config
+
+
+def run_training(
+    config: Config, resume: bool = False, quiet: bool = False
+) -> tuple[Detr3D, dict[str, Any], Config]:
+    """Train as ``config`` says, in ``config.run.out`` (resuming its last.pth when ``resume``). Returns the
+    trained model, the summary of `train` and the resolved config (``train.total_steps`` as run), which is
+    also written to ``OUT/config.json``."""
+    if config.run.threads:
+        torch.set_num_threads(config.run.threads)
+    cfg = config.train
+    if quiet:
+        cfg = dataclasses.replace(cfg, progress=False)
+    dataset = build_dataset(config.data, seed=cfg.seed)
+    if config.run.epochs is not None:
+        cfg = dataclasses.replace(
+            cfg, total_steps=max(1, math.ceil(config.run.epochs * len(dataset) / cfg.batch_size))
+        )
+    torch.manual_seed(cfg.seed)
+    model = build_model(config.model)
+    budget = config.run.time_budget_s
+    fit = config.run.fit_schedule_to_budget and not resume
+    if fit:
+        augment = TrainAugmentation.default(cfg.photometric, cfg.grid_mask)
+        per_step = seconds_per_step(
+            model, dataset, cfg.batch_size, precision=cfg.precision, augmentation=augment
+        )
+        cfg = dataclasses.replace(cfg, total_steps=max(1, int(budget / per_step)))
+    config = dataclasses.replace(config, train=cfg)
+    out = Path(config.run.out)
+    if distributed.context().is_main:  # under torchrun, one writer
+        save_config(config, out / CONFIG_NAME)
+    summary = train(
+        model,
+        dataset,
+        cfg,
+        out,
+        resume=resume,
+        time_budget_s=budget,
+        model_config=config.model,
+        fit_schedule_to_budget=fit,
+    )
+    config = dataclasses.replace(config, train=dataclasses.replace(cfg, total_steps=summary["total_steps"]))
+    if distributed.context().is_main:
+        save_config(config, out / CONFIG_NAME)
+    return model, summary, config

@@ -1,6 +1,6 @@
-"""The demo's learning curve: train the demo's configuration (model, data, schedule, precision of
-``detr3d demo``) on the embedded dataset for a wall-clock budget, evaluating on the val split every few
-minutes of training.
+"""The demo's learning curve: train the demo's configuration (detr3d/configs/demo.json, with ``--set``
+overrides) on the embedded dataset for a wall-clock budget, evaluating on the val split every few minutes
+of training.
 
 Prints and writes (JSON) rows of (minutes of training, samples seen, mAP, NDS, car AP@2m and @4m, mATE,
 mAOE). The schedule (cosine over ``total_steps``) is fitted to the whole budget as in ``detr3d demo``, so
@@ -13,16 +13,15 @@ counted as training.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
-from detr3d.cli import DEMO_TRAIN, demo_image_scale, demo_precision
-from detr3d.config import PRECISIONS, ModelConfig, TrainConfig
-from detr3d.datasets.synthetic import SyntheticNuScenes
+from detr3d.config import load_config
+from detr3d.datasets.build import build_dataset
 from detr3d.evaluation.inference import evaluate_model
 from detr3d.models import build_model
 from detr3d.training.budget import seconds_per_step
@@ -35,8 +34,13 @@ def main() -> None:
     p.add_argument("--eval-every", type=float, default=4.0, help="minutes of training between evaluations")
     p.add_argument("--val-samples", type=int, default=150, help="val samples per evaluation (default 150)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--image-scale", type=float, help="default: the demo's for this CPU and precision")
-    p.add_argument("--precision", choices=PRECISIONS, help="default: the demo's choice for this CPU")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a key of the demo config, e.g. train.precision=bfloat16 data.image_scale=0.2",
+    )
     p.add_argument(
         "--no-dense-head",
         action="store_true",
@@ -47,21 +51,24 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     out = Path(args.out)
-    precision = args.precision or demo_precision()
-    if args.image_scale is None:
-        args.image_scale = demo_image_scale(precision)
-    train_set = SyntheticNuScenes("train", image_scale=args.image_scale)
-    val_set = SyntheticNuScenes("val", num_samples=args.val_samples, image_scale=args.image_scale)
-    plain = {"dense_head": False, "proposal_queries": 0}  # neither the auxiliary loss nor its proposals
-    model_cfg = ModelConfig.cpu_demo(**(plain if args.no_dense_head else {}))
-    torch.manual_seed(0)
-    model = build_model(model_cfg)
-    budget = args.minutes * 60.0
-    steps = max(1, int(budget / seconds_per_step(model, train_set, precision=precision)))
-    cfg = TrainConfig(**{**DEMO_TRAIN, "total_steps": steps, "precision": precision, "progress": False})
+    overrides = [
+        f"data.val_samples={args.val_samples}",
+        f"run.time_budget_s={args.minutes * 60.0}",
+        *args.set,
+    ]
+    if args.no_dense_head:  # neither the auxiliary loss nor its proposals
+        overrides += ["model.dense_head=false", "model.num_proposals=0"]
+    config = load_config("demo", overrides)
+    train_set = build_dataset(config.data, seed=config.train.seed)
+    val_set = build_dataset(config.data, val=True, seed=config.train.seed)
+    torch.manual_seed(config.train.seed)
+    model = build_model(config.model)
+    budget = config.run.time_budget_s
+    per_step = seconds_per_step(model, train_set, precision=config.train.precision)
+    cfg = dataclasses.replace(config.train, total_steps=max(1, int(budget / per_step)), progress=False)
     print(
-        f"images {train_set.image_size}, {precision}; schedule: ~{steps} steps for {args.minutes:g} min "
-        f"(refitted as it runs); evaluating every {args.eval_every:g} min"
+        f"images {train_set.image_size}, {cfg.precision}; schedule: ~{cfg.total_steps} steps for "
+        f"{args.minutes:g} min (refitted as it runs); evaluating every {args.eval_every:g} min"
     )
     rows: list[dict] = []
 
@@ -88,9 +95,7 @@ def main() -> None:
         )
         out.mkdir(parents=True, exist_ok=True)
         payload = {
-            "model_config": asdict(model_cfg),
-            "train_config": asdict(cfg),
-            "image_scale": args.image_scale,
+            "config": dataclasses.replace(config, train=cfg).to_dict(),
             "rows": rows,
         }
         (out / "learning_curve.json").write_text(json.dumps(payload, indent=1))
@@ -110,7 +115,7 @@ def main() -> None:
         out,
         time_budget_s=budget,
         callback=callback,
-        model_config=model_cfg,
+        model_config=config.model,
         fit_schedule_to_budget=True,
     )
     if not rows or rows[-1]["samples_seen"] != summary["samples_seen"]:

@@ -2,7 +2,7 @@
 
 Hypothesis profiles (tests that pin their own ``@settings`` keep them):
   ci    the default: a bounded number of examples, no deadline (2 shared cores), derandomized so that CI runs
-        are reproducible; tests/test_ops_fuzz.py runs in well under a minute.
+        are reproducible; tests/ops/test_ops_fuzz.py runs in well under a minute.
   long  thousands of examples per property, random seeds: ``pytest --hypothesis-profile=long``.
 """
 

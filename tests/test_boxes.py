@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from random_geometry import random_boxes, random_rotation, rigid  # tests/ is on sys.path
 
 from detr3d.boxes import (
     POST_CENTER_RANGE,
@@ -18,27 +19,6 @@ from detr3d.boxes import (
 )
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.geometry import quaternion_to_matrix, yaw_to_quaternion
-
-
-def _random_boxes(gen: torch.Generator, k: int) -> torch.Tensor:
-    centre = torch.rand(k, 3, generator=gen, dtype=torch.float64) * 100 - 50
-    size = torch.rand(k, 3, generator=gen, dtype=torch.float64) * 5 + 0.1
-    yaw = torch.rand(k, 1, generator=gen, dtype=torch.float64) * 2 * math.pi - math.pi
-    vel = torch.randn(k, 2, generator=gen, dtype=torch.float64)
-    return torch.cat([centre, size, yaw, vel], dim=1)
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
-
-
-def _rigid(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3], m[:3, 3] = rot, trans
-    return m
-
 
 # ------------------------------------------------------------------------------------------- code
 
@@ -52,7 +32,7 @@ def test_encode_layout_matches_original_order():
 
 def test_code_round_trip():
     gen = torch.Generator().manual_seed(0)
-    boxes = _random_boxes(gen, 50).reshape(5, 10, 9)
+    boxes = random_boxes(gen, 50).reshape(5, 10, 9)
     assert torch.allclose(decode_code(encode_boxes(boxes)), boxes, atol=1e-10)
 
 
@@ -134,10 +114,10 @@ def test_decode_predictions_validates():
 
 def test_result_dict_round_trip_general_rotation():
     rng = np.random.default_rng(4)
-    boxes = _random_boxes(torch.Generator().manual_seed(4), 20).numpy()
+    boxes = random_boxes(torch.Generator().manual_seed(4), 20).numpy()
     scores = rng.uniform(size=20).astype(np.float32)
     labels = rng.integers(0, 10, size=20)
-    lidar2global = _rigid(_random_rotation(rng), rng.normal(size=3) * 100)
+    lidar2global = rigid(random_rotation(rng), rng.normal(size=3) * 100)
     dicts = boxes_to_result_dicts(boxes, scores, labels, lidar2global, sample_token="tok")
     global2lidar = np.linalg.inv(lidar2global)
     for d, box, score, label in zip(dicts, boxes, scores, labels, strict=True):
@@ -164,9 +144,9 @@ def test_result_dict_round_trip_general_rotation():
 def test_result_dict_velocity_round_trip_upright_frame():
     """nuScenes keeps only (vx, vy) of the rotated velocity, so velocity round-trips for z-preserving frames."""
     rng = np.random.default_rng(5)
-    boxes = _random_boxes(torch.Generator().manual_seed(5), 10).numpy()
+    boxes = random_boxes(torch.Generator().manual_seed(5), 10).numpy()
     rot = quaternion_to_matrix(yaw_to_quaternion(1.3))
-    lidar2global = _rigid(rot, np.array([300.0, 1200.0, 1.5]))
+    lidar2global = rigid(rot, np.array([300.0, 1200.0, 1.5]))
     dicts = boxes_to_result_dicts(boxes, np.ones(10), rng.integers(0, 10, 10), lidar2global)
     for d, box in zip(dicts, boxes, strict=True):
         # the global yaw is the lidar yaw plus the frame's

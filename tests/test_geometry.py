@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from random_geometry import random_boxes, random_rotation, rigid  # tests/ is on sys.path
 
 from detr3d.geometry import (
     box_corners,
@@ -22,34 +23,13 @@ from detr3d.geometry import (
     yaw_to_quaternion,
 )
 
-
-def _random_boxes(gen: torch.Generator, k: int) -> torch.Tensor:
-    centre = torch.rand(k, 3, generator=gen, dtype=torch.float64) * 100 - 50
-    size = torch.rand(k, 3, generator=gen, dtype=torch.float64) * 5 + 0.1
-    yaw = torch.rand(k, 1, generator=gen, dtype=torch.float64) * 2 * math.pi - math.pi
-    vel = torch.randn(k, 2, generator=gen, dtype=torch.float64)
-    return torch.cat([centre, size, yaw, vel], dim=1)
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    return q if np.linalg.det(q) > 0 else -q
-
-
-def _rigid(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
-    m = np.eye(4)
-    m[:3, :3], m[:3, 3] = rot, trans
-    return m
-
-
 # ------------------------------------------------------------------------------------ quaternions
 
 
 def test_quaternion_matrix_round_trip():
     rng = np.random.default_rng(2)
     for _ in range(50):
-        rot = _random_rotation(rng)
+        rot = random_rotation(rng)
         q = matrix_to_quaternion(rot)
         assert abs(np.linalg.norm(q) - 1) < 1e-12 and q[0] >= 0
         np.testing.assert_allclose(quaternion_to_matrix(q), rot, atol=1e-12)
@@ -94,7 +74,7 @@ def test_rot_z_and_yaw_of_matrix():
 
 def test_rigid_inverse_matches_linalg_inv_batched():
     rng = np.random.default_rng(7)
-    mats = np.stack([_rigid(_random_rotation(rng), rng.normal(size=3) * 50) for _ in range(6)]).reshape(
+    mats = np.stack([rigid(random_rotation(rng), rng.normal(size=3) * 50) for _ in range(6)]).reshape(
         2, 3, 4, 4
     )
     np.testing.assert_allclose(rigid_inverse(mats), np.linalg.inv(mats), atol=1e-12)
@@ -103,8 +83,8 @@ def test_rigid_inverse_matches_linalg_inv_batched():
 
 def test_lidar_to_global_and_its_errors():
     rng = np.random.default_rng(8)
-    ego2global = _rigid(rot_z(0.3), np.array([600.0, 1200.0, 0.0]))
-    lidar2ego = _rigid(_random_rotation(rng), np.array([0.9, 0.0, 1.84]))
+    ego2global = rigid(rot_z(0.3), np.array([600.0, 1200.0, 0.0]))
+    lidar2ego = rigid(random_rotation(rng), np.array([0.9, 0.0, 1.84]))
     meta = {"sample_token": "tok", "ego2global": ego2global, "lidar2ego": lidar2ego.tolist()}
     out = lidar_to_global(meta)
     assert out.dtype == np.float64 and out.shape == (4, 4)
@@ -160,7 +140,7 @@ def test_corners_hand_computed():
 
 
 def test_corners_centre_and_extent():
-    boxes = _random_boxes(torch.Generator().manual_seed(6), 5)
+    boxes = random_boxes(torch.Generator().manual_seed(6), 5)
     corners = box_corners(boxes)
     assert torch.allclose(corners.mean(dim=1), boxes[:, :3])
     # edge 0-4 runs along the heading with length l; 0-1 across with length w; 0-3 vertical with length h

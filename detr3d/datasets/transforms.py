@@ -4,7 +4,7 @@ Both act on the pixels only. Geometry (lidar2img, boxes) is untouched on purpose
 need matching lidar2img / box updates and the original DETR3D nuScenes config uses neither.
 
 Everything is drawn from an explicit ``torch.Generator``, so a batch is augmented identically whenever the
-generator state is the same (the engine seeds one generator per step from ``(seed, step)``, which makes
+generator state is the same (the training loop seeds one generator per step from ``(seed, step)``, which makes
 resumed runs repeat the uninterrupted run exactly).
 
 - `PhotoMetricDistortion`: mmdet's ``PhotoMetricDistortion`` as used by DETR3D (per image, each step with

@@ -3,7 +3,7 @@ them into a process group (gloo on CPU, nccl with CUDA) and answers the few ques
 
     torchrun --standalone --nproc-per-node 2 -m detr3d train --batch-size 1 --steps 2000
 
-Every rank runs the same `detr3d.engine.train`; with a process group initialised it wraps the model in
+Every rank runs the same `detr3d.training.loop.train`; with a process group initialised it wraps the model in
 DistributedDataParallel, gives each rank a disjoint block of every step's samples, reduces the loss
 normaliser over ranks (as the original DETR3D's ``reduce_mean`` of the box count) and lets only rank 0
 write checkpoints and logs. Stopping (time budget, callback) is agreed on by all ranks, so none is left

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import math
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -11,11 +13,27 @@ import pytest
 from detr3d.classes import CLASSES
 from detr3d.evaluation.metric import TP_METRICS, evaluate, evaluate_subset, filter_boxes, format_table
 
-nuscenes = pytest.importorskip("nuscenes")
-from nuscenes.eval.common.config import config_factory  # noqa: E402
-from nuscenes.eval.common.data_classes import EvalBoxes  # noqa: E402
-from nuscenes.eval.detection.data_classes import DetectionBox, DetectionConfig  # noqa: E402
-from nuscenes.eval.detection.evaluate import DetectionEval  # noqa: E402
+if TYPE_CHECKING:
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.detection.data_classes import DetectionConfig
+
+
+def _devkit() -> SimpleNamespace:
+    """nuscenes-devkit's evaluation classes; skips the calling test (only it) when the devkit is missing."""
+    pytest.importorskip("nuscenes")
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.detection.data_classes import DetectionBox, DetectionConfig
+    from nuscenes.eval.detection.evaluate import DetectionEval
+
+    return SimpleNamespace(
+        config_factory=config_factory,
+        EvalBoxes=EvalBoxes,
+        DetectionBox=DetectionBox,
+        DetectionConfig=DetectionConfig,
+        DetectionEval=DetectionEval,
+    )
+
 
 TOL = 1e-9
 
@@ -150,13 +168,13 @@ def make_scene(seed: int, n_samples: int = 6, noise: float = 1.0, max_per_class:
 
 def _to_devkit(boxes_by_sample: dict, tokens) -> EvalBoxes:
     """EvalBoxes of DetectionBox, ego_translation as the devkit's add_center_dist sets it (box - ego)."""
-    eval_boxes = EvalBoxes()
+    eval_boxes = _devkit().EvalBoxes()
     for token in tokens:
         devkit_boxes = []
         for box in boxes_by_sample.get(token, []):
             ego = box.get("ego_translation", (0.0, 0.0, 0.0))
             devkit_boxes.append(
-                DetectionBox(
+                _devkit().DetectionBox(
                     sample_token=token,
                     translation=tuple(float(v) for v in box["translation"]),
                     size=tuple(float(v) for v in box["size"]),
@@ -186,7 +204,7 @@ def _devkit_filter(eval_boxes: EvalBoxes, class_range: dict) -> EvalBoxes:
 def devkit_metrics(gt: dict, pred: dict, cfg: DetectionConfig):
     """The devkit's DetectionEval.evaluate on our dicts (the object is built without a NuScenes instance)."""
     tokens = list(gt)
-    evaluator = DetectionEval.__new__(DetectionEval)
+    evaluator = _devkit().DetectionEval.__new__(_devkit().DetectionEval)
     evaluator.cfg = cfg
     evaluator.verbose = False
     evaluator.gt_boxes = _devkit_filter(_to_devkit(gt, tokens), cfg.class_range)
@@ -196,7 +214,7 @@ def devkit_metrics(gt: dict, pred: dict, cfg: DetectionConfig):
 
 
 def _cvpr_config() -> DetectionConfig:
-    return config_factory("detection_cvpr_2019")
+    return _devkit().config_factory("detection_cvpr_2019")
 
 
 def _differences(ours: dict, metrics) -> dict[str, float]:
@@ -254,7 +272,7 @@ def test_crowded_scenes_match_devkit(seed):
 def test_custom_settings_match_devkit():
     gt, pred = make_scene(20)
     ranges = dict(_cvpr_config().class_range, car=25, pedestrian=20)
-    cfg = DetectionConfig(ranges, "center_distance", [0.25, 1.0, 3.0], 1.0, 0.2, 0.05, 500, 5)
+    cfg = _devkit().DetectionConfig(ranges, "center_distance", [0.25, 1.0, 3.0], 1.0, 0.2, 0.05, 500, 5)
     kwargs = dict(class_range={"car": 25, "pedestrian": 20}, dist_ths=(0.25, 1.0, 3.0), dist_th_tp=1.0)
     ours = assert_matches_devkit(gt, pred, cfg, min_recall=0.2, min_precision=0.05, **kwargs)
     expected = {"AP", "AP@0.25", "AP@1.0", "AP@3.0", *TP_METRICS.values()}

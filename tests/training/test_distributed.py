@@ -164,7 +164,7 @@ def test_only_rank_zero_writes_and_prints(runs):
     assert sorted(p.name for p in (root / "ddp").iterdir()) == ["config.json", "last.pth", "log.jsonl"]
     events = [r["event"] for r in read_log(root / "ddp")]
     assert events == ["start", "train", "stop", "resume", *["train"] * (STEPS - 1), "stop"]
-    assert stdout.count("samples/s; checkpoint") == 1
+    assert stdout.count("samples/s in") == 1
 
 
 def test_non_train_commands_refuse_torchrun(monkeypatch, capsys):

@@ -1,7 +1,7 @@
 """Pipeline faults (issue #7): broken dataset files, interrupted checkpoint writes, unsafe checkpoint loads.
 
 Covered elsewhere, not repeated here: an exception half way through a checkpoint write
-(tests/test_engine.py::test_checkpoint_write_is_atomic), unreadable / foreign checkpoints naming the file
+(tests/training/test_training.py::test_checkpoint_write_is_atomic), unreadable / foreign checkpoints naming the file
 (test_load_checkpoint_errors_name_the_file), and a NaN loss stopping training with the last good checkpoint
 kept (test_nan_stops_training_and_keeps_the_last_good_checkpoint).
 """
@@ -141,6 +141,7 @@ def test_annotation_table_missing_records_loads_with_fewer_boxes(root):
 
 
 def test_missing_table_folder_names_the_folder(tmp_path):
+    pytest.importorskip("nuscenes")  # without the devkit the error names the missing extra instead
     with pytest.raises(FileNotFoundError, match=re.escape(str((tmp_path / VERSION).resolve()))):
         NuScenesDataset(tmp_path, VERSION, SPLIT)
 

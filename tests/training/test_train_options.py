@@ -189,7 +189,7 @@ def test_resume_after_the_process_is_killed(tmp_path):
     assert rows[resume]["step"] == saved
     after = [r for r in rows[resume:] if r["event"] == "train"]
     assert [r["step"] for r in after] == list(range(saved + 1, steps + 1))  # the counter continues
-    cfg = TrainConfig.from_dict(ckpt["train_config"])
+    cfg = TrainConfig(**ckpt["train_config"])
     for r in after:  # the schedule continues: the lr of step s is the schedule's, not a restarted one
         assert r["lr"] == pytest.approx(cfg.lr * lr_at(r["step"] - 1, cfg), rel=1e-9)
     final = torch.load(out / "last.pth", weights_only=True)

@@ -1,4 +1,4 @@
-"""The training engine: schedule, optimiser groups, crash-safe checkpoints, exact resume, NaN stop,
+"""Training: schedule, optimiser groups, crash-safe checkpoints, exact resume, NaN stop,
 prediction/ground-truth dicts, and the training augmentation (GridMask, photometric distortion)."""
 
 from __future__ import annotations

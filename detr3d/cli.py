@@ -23,6 +23,7 @@ import torch
 
 from detr3d.config import (
     DATASETS,
+    DEVICES,
     NORMALIZATIONS,
     PRECISIONS,
     Config,
@@ -38,7 +39,7 @@ from detr3d.evaluation.inference import evaluate_model, predict
 from detr3d.evaluation.metric import format_table
 from detr3d.io import write_json
 from detr3d.training import distributed
-from detr3d.training.checkpoint import CheckpointError, model_from_checkpoint, save_model
+from detr3d.training.checkpoint import CheckpointError, model_from_checkpoint, resolve_device, save_model
 from detr3d.training.run import resume_config, run_training
 from detr3d.training.step import NonFiniteLossError
 from detr3d.viz import visualize
@@ -71,7 +72,13 @@ CONFIG_FLAGS: tuple[tuple[str, type, str, str], ...] = (
     ("--data", str, "data.dataset", f"one of {DATASETS}"),
     ("--root", str, "data.root", "nuScenes root (holds VERSION/, samples/, maps/)"),
     ("--version", str, "data.version", "nuScenes table folder, e.g. v1.0-mini"),
-    ("--normalization", str, "data.normalization", f"one of {NORMALIZATIONS}: nuScenes image normalisation"),
+    (
+        "--normalization",
+        str,
+        "model.normalization",
+        f"one of {NORMALIZATIONS}: the input convention of the weights",
+    ),
+    ("--device", str, "run.device", f"one of {DEVICES}"),
 )
 
 
@@ -113,6 +120,7 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="nuScenes: drop samples with missing images, replace undecodable ones (data.skip_bad_samples)",
     )
+    g.add_argument("--cbgs", action="store_true", help="class-balanced grouping and sampling (data.cbgs)")
     g.add_argument("--augment", action="store_true", help="photometric distortion and GridMask on")
     g.add_argument("--no-augment", action="store_true", help="photometric distortion and GridMask off")
     g.add_argument(
@@ -140,6 +148,8 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         out.append("train.tensorboard=true")
     if args.skip_bad_samples:
         out.append("data.skip_bad_samples=true")
+    if args.cbgs:
+        out.append("data.cbgs=true")
     if args.threads:
         out.append(f"run.threads={args.threads}")
     return out
@@ -182,7 +192,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     )
     model, summary, config = run_training(config, quiet=args.quiet)
     _print_summary(summary, config)
-    val = build_dataset(config.data, val=True, seed=config.train.seed)
+    val = build_dataset(config.data, config.model.normalization, val=True, seed=config.train.seed)
     result = evaluate_model(model, val, per_layer=True, progress=not args.quiet)
     result.update(train=summary, config=config.to_dict())
     _print_result(result)
@@ -207,8 +217,9 @@ def _add_checkpoint_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--normalization",
         choices=NORMALIZATIONS,
-        help="nuScenes image normalisation (default: the checkpoint's, else pytorch)",
+        help="the input convention of the weights: the checkpoint records it; a different value is an error",
     )
+    p.add_argument("--device", default="cpu", choices=DEVICES, help="where the model runs (default cpu)")
     p.add_argument(
         "--skip-bad-samples",
         action="store_true",
@@ -224,9 +235,21 @@ def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
             raise UsageError(f"--{name.replace('_', '-')}: expected a positive number, got {value}")
 
 
+def _checkpoint_model(args: argparse.Namespace) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The checkpoint's model on ``--device``; ``--normalization`` may only repeat what it records."""
+    model, ckpt = model_from_checkpoint(args.checkpoint)
+    recorded = ckpt["model_config"].get("normalization", "pytorch")
+    if args.normalization is not None and args.normalization != recorded:
+        raise UsageError(
+            f"--normalization {args.normalization}: the checkpoint {args.checkpoint!r} records {recorded!r} "
+            "(the convention its weights were trained with); drop the flag"
+        )
+    return model.to(resolve_device(args.device)), ckpt
+
+
 def _eval_dataset(args: argparse.Namespace, ckpt: dict[str, Any]) -> Any:
-    """The split to evaluate on: the flags, else what the checkpoint was trained on (image scale, seed,
-    normalisation)."""
+    """The split to evaluate on: the flags, else what the checkpoint was trained on (image scale, seed),
+    in the normalisation the checkpoint records."""
     _checked_positive(args, ("num_samples", "image_scale", "max_num"))
     info = ckpt.get("dataset") or {}
     nuscenes = args.data == "nuscenes"
@@ -238,11 +261,11 @@ def _eval_dataset(args: argparse.Namespace, ckpt: dict[str, Any]) -> Any:
         val_split=args.split,
         image_scale=scale,
         val_samples=args.num_samples,
-        normalization=args.normalization or info.get("normalization"),
         skip_bad_samples=args.skip_bad_samples,
     )
     seed = args.seed if args.seed is not None else info.get("seed", 0)
-    return build_dataset(data, val=True, seed=seed)
+    normalization = ckpt["model_config"].get("normalization", "pytorch")
+    return build_dataset(data, normalization, val=True, seed=seed)
 
 
 def _summary_line(result: dict[str, Any]) -> str:
@@ -263,7 +286,7 @@ def _print_result(result: dict[str, Any]) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    model, ckpt = model_from_checkpoint(args.checkpoint)
+    model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
     result = evaluate_model(
         model,
@@ -286,7 +309,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_predict(args: argparse.Namespace) -> int:
     if args.max_num > 500:
         raise UsageError("--max-num: nuScenes submissions allow at most 500 boxes per sample")
-    model, ckpt = model_from_checkpoint(args.checkpoint)
+    model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
     results = predict(model, dataset, frame=args.frame, max_num=args.max_num, progress=True)
     if args.data == "nuscenes":
@@ -299,7 +322,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 def _cmd_visualize(args: argparse.Namespace) -> int:
     _checked_positive(args, ("bev_range", "dpi", "bev_dpi"))
-    model, ckpt = model_from_checkpoint(args.checkpoint)
+    model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
     if not -len(dataset) <= args.index < len(dataset):
         raise UsageError(f"--index: {args.index} out of range for {len(dataset)} samples of {args.split!r}")
@@ -375,7 +398,7 @@ def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
         state,
         report.model_config,
         args.output,
-        dataset={"normalization": report.model_config["style"], "image_scale": 1.0},
+        dataset={"image_scale": 1.0},
         converted_from={"path": str(args.input), "report": report.to_dict()},
     )
     print(report.summary())

@@ -27,6 +27,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from detr3d.datasets.sample import NORMALIZATIONS as IMAGE_NORMALIZATIONS
 from detr3d.io import write_json
 
 __all__ = [
@@ -50,7 +51,9 @@ __all__ = [
 CONFIG_NAME = "config.json"
 
 DATASETS = ("synthetic", "nuscenes")
-NORMALIZATIONS = ("pytorch", "caffe")
+NORMALIZATIONS = tuple(IMAGE_NORMALIZATIONS)
+BACKBONES = ("resnet", "vovnet")
+DEVICES = ("cpu", "cuda")
 REFERENCE_INITS = ("paper", "uniform")
 PRECISIONS = ("float32", "bfloat16")
 DEPTHS = (18, 34, 50, 101)
@@ -76,15 +79,22 @@ class ModelConfig:
     """The network (`detr3d.models.build_model`). The defaults are the paper's R50 setup (pretrained-weight
     style: frozen stem + layer1, frozen BatchNorm, 900 queries, 6 layers, 256 channels).
 
-    ``depth`` ResNet depth; ``frozen_stages`` stages with frozen weights (-1: none); ``norm`` "frozen" or
-    "batch" BatchNorm, ``norm_eval`` keeps BatchNorm statistics fixed in training; ``style`` where the
-    bottleneck strides ("pytorch" in the 3x3, "caffe" in the 1x1); ``reference_init`` the query priors'
-    init ("paper" or "uniform" over the BEV range); ``dropout`` of the decoder layers. Not in the paper,
-    off by default: ``dense_head`` the auxiliary centre-heatmap head (`detr3d.models.dense_head`) and
-    ``num_proposals`` extra queries per sample from its heatmap peaks (`detr3d.models.proposals`).
+    ``backbone`` "resnet" (``depth`` 18/34/50/101) or "vovnet" (VoVNetV2-99 with eSE, DD3D's, the
+    published test-set model's); ``stage_with_dcn`` which ResNet stages use modulated deformable
+    convolutions (DCNv2) in their 3x3 convs (the published R101: the last two); ``normalization`` the input
+    convention the weights expect (`detr3d.datasets.sample.NORMALIZATIONS`: every dataset feeding this
+    model normalises its images so); ``frozen_stages`` stages with frozen weights (-1: none); ``norm``
+    "frozen" or "batch" BatchNorm, ``norm_eval`` keeps BatchNorm statistics fixed in training; ``style``
+    where the ResNet bottleneck strides ("pytorch" in the 3x3, "caffe" in the 1x1); ``reference_init`` the
+    query priors' init ("paper" or "uniform" over the BEV range); ``dropout`` of the decoder layers. Not in
+    the paper, off by default: ``dense_head`` the auxiliary centre-heatmap head (`detr3d.models.dense_head`)
+    and ``num_proposals`` extra queries per sample from its heatmap peaks (`detr3d.models.proposals`).
     """
 
+    backbone: str = "resnet"
     depth: int = 50
+    stage_with_dcn: tuple[bool, bool, bool, bool] = (False, False, False, False)
+    normalization: str = "pytorch"
     num_queries: int = 900
     num_layers: int = 6
     embed_dims: int = 256
@@ -98,7 +108,23 @@ class ModelConfig:
     num_proposals: int = 0
 
     def __post_init__(self) -> None:
+        _check(self.backbone in BACKBONES, "backbone", f"one of {BACKBONES}", self.backbone)
         _check(self.depth in DEPTHS, "depth", f"one of {DEPTHS}", self.depth)
+        self.stage_with_dcn = tuple(self.stage_with_dcn)
+        _check(
+            len(self.stage_with_dcn) == 4 and all(isinstance(v, bool) for v in self.stage_with_dcn),
+            "stage_with_dcn",
+            "4 booleans (one per ResNet stage)",
+            self.stage_with_dcn,
+        )
+        if any(self.stage_with_dcn) and (self.backbone != "resnet" or self.depth < 50):
+            raise ValueError("stage_with_dcn: DCN is built into ResNet-50/101 bottlenecks only")
+        _check(
+            self.normalization in NORMALIZATIONS,
+            "normalization",
+            f"one of {NORMALIZATIONS}",
+            self.normalization,
+        )
         for name in ("num_queries", "num_layers", "embed_dims"):
             value = getattr(self, name)
             _check(_is_int(value) and value >= 1, name, "a positive int", value)
@@ -206,8 +232,9 @@ class DataConfig:
     ``split`` the training split (None: "train" (synthetic) or "mini_train" (nuScenes)) and ``val_split``
     the one ``detr3d demo`` evaluates on (None: "val" or "mini_val"); ``image_scale`` of 1600x900 (None:
     the stored nuScenes size; the synthetic dataset then uses 0.14); ``num_samples`` / ``val_samples`` of
-    the synthetic splits (None: all); ``normalization`` of nuScenes images (None: pytorch; caffe for
-    caffe-style backbones); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
+    the synthetic splits (None: all); ``cbgs`` class-balanced grouping and sampling of the training
+    split (mmdet3d's ``CBGSDataset``: every class as frequent as the most frequent one, by duplicating
+    samples); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
     undecodable ones (counted, with a warning) instead of stopping with an error.
     """
 
@@ -219,7 +246,7 @@ class DataConfig:
     image_scale: float | None = 0.14
     num_samples: int | None = None
     val_samples: int | None = None
-    normalization: str | None = None
+    cbgs: bool = False
     skip_bad_samples: bool = False
 
     def __post_init__(self) -> None:
@@ -229,12 +256,6 @@ class DataConfig:
         for name in ("num_samples", "val_samples"):
             value = getattr(self, name)
             _check(value is None or (_is_int(value) and value >= 1), name, "a positive int or null", value)
-        _check(
-            self.normalization is None or self.normalization in NORMALIZATIONS,
-            "normalization",
-            f"one of {NORMALIZATIONS} or null",
-            self.normalization,
-        )
 
 
 @dataclass
@@ -243,13 +264,15 @@ class RunConfig:
     ``train.total_steps = ceil(epochs * len(train set) / batch_size)``; ``time_budget_s`` stops (and saves)
     when training has taken that long; ``fit_schedule_to_budget`` (with a budget) sets
     ``train.total_steps`` from the measured step time, before and while training, so that the warm-up +
-    cosine schedule ends with the budget; ``threads`` torch threads (0: the idle cores)."""
+    cosine schedule ends with the budget; ``threads`` torch threads (0: the idle cores); ``device`` where
+    the model runs ("cuda": the sampling op then takes its pure-PyTorch reference path)."""
 
     out: str = "runs/train"
     epochs: float | None = None
     time_budget_s: float | None = None
     fit_schedule_to_budget: bool = False
     threads: int = 0
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         for name in ("epochs", "time_budget_s"):
@@ -257,6 +280,7 @@ class RunConfig:
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number or null, got {value!r}")
         _check(_is_int(self.threads) and self.threads >= 0, "threads", "a non-negative int", self.threads)
+        _check(self.device in DEVICES, "device", f"one of {DEVICES}", self.device)
         if self.fit_schedule_to_budget and self.time_budget_s is None:
             raise ValueError("fit_schedule_to_budget: needs time_budget_s")
         if self.fit_schedule_to_budget and self.epochs is not None:
@@ -300,6 +324,8 @@ def _hints(cls: type) -> dict[str, Any]:
 
 def _type_name(hint: Any) -> str:
     args = typing.get_args(hint)
+    if typing.get_origin(hint) is tuple:
+        return f"a list of {len(args)} {_type_name(args[0])}"
     if typing.get_origin(hint) in (typing.Union, types.UnionType):
         names = [_type_name(a) for a in args if a is not type(None)]
         return " or ".join(names) + (" or null" if type(None) in args else "")
@@ -319,6 +345,12 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
                 return _coerce(key, value, arg)
             except ValueError:
                 continue
+    elif typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if isinstance(value, list | tuple) and len(value) == len(args):
+            return tuple(
+                _coerce(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True))
+            )
     else:
         is_number = isinstance(value, int | float) and not isinstance(value, bool)
         if hint is float and is_number:

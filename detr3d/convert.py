@@ -281,6 +281,7 @@ def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[
         "norm": "frozen",
         "norm_eval": True,
         "style": style,
+        "normalization": "caffe" if style == "caffe" else "pytorch",
     }
     num_points = int(attn_w.shape[0]) // (num_cams * num_levels)
     if num_points != 1:

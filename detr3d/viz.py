@@ -29,7 +29,6 @@ import torch
 
 from detr3d.boxes import BOX_DIM, POST_CENTER_RANGE, decode_predictions, range_to_metres
 from detr3d.classes import CLASSES
-from detr3d.datasets.sample import normalize_images
 from detr3d.geometry import box_corners
 
 __all__ = [
@@ -149,13 +148,13 @@ def _raw_sample(dataset: Any, index: int) -> tuple[dict[str, Any], torch.Tensor]
     """(the sample with ``images_uint8``, the normalised padded model input (N, 3, H, W))."""
     if hasattr(dataset, "render_sample"):  # SyntheticNuScenes
         raw = dataset.render_sample(index)
-        return raw, normalize_images(raw["images_uint8"], raw["image_size"])
-    if hasattr(dataset, "raw_sample"):  # NuScenesDataset
+    elif hasattr(dataset, "raw_sample"):  # NuScenesDataset
         raw = dataset.raw_sample(index)
-        return raw, dataset.normalize(raw["images_uint8"], raw["image_size"])
-    raise ValueError(
-        f"dataset: {type(dataset).__name__} has neither render_sample nor raw_sample (no raw images)"
-    )
+    else:
+        raise ValueError(
+            f"dataset: {type(dataset).__name__} has neither render_sample nor raw_sample (no raw images)"
+        )
+    return raw, dataset.normalize(raw["images_uint8"], raw["image_size"])
 
 
 def _metres(points: torch.Tensor, pc_range: Sequence[float]) -> np.ndarray:

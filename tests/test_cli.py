@@ -196,3 +196,42 @@ def test_nuscenes_flow_through_the_cli(tmp_path, capsys):
     assert 0.0 <= summary["nd_score"] <= 1.0
     assert main(["evaluate", *common, "--split", "mini_val", "--checkpoint", str(run / "last.pth")]) == 0
     assert "NDS" in capsys.readouterr().out
+
+
+def test_the_normalisation_travels_with_the_checkpoint(trained, capsys):
+    import detr3d
+    from detr3d.datasets.sample import NORMALIZATIONS
+
+    ckpt = str(trained / "last.pth")
+    assert detr3d.load_model(ckpt).normalization == NORMALIZATIONS["pytorch"]
+    args = ["--checkpoint", ckpt, "--num-samples", "1", *COMMON]
+    assert main(["evaluate", *args, "--normalization", "caffe"]) == 2
+    err = capsys.readouterr().err
+    assert "--normalization caffe" in err and "records 'pytorch'" in err
+    assert main(["evaluate", *args, "--normalization", "pytorch", "--output", str(trained / "m.json")]) == 0
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error without a GPU")
+def test_cuda_without_a_gpu_is_a_clear_error(trained, capsys):
+    ckpt = str(trained / "last.pth")
+    assert main(["evaluate", "--checkpoint", ckpt, "--num-samples", "1", "--device", "cuda", *COMMON]) == 2
+    assert "no CUDA GPU" in capsys.readouterr().err
+    assert (
+        main(["train", "--out", str(trained / "cuda"), "--device", "cuda", "--steps", "1", *TINY, *COMMON])
+        == 2
+    )
+    assert "no CUDA GPU" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_evaluate_on_cuda_matches_the_cpu(trained):
+    import detr3d
+    from detr3d.evaluation.inference import predict
+
+    data = SyntheticNuScenes("val", num_samples=1, image_scale=0.04)
+    cpu = predict(detr3d.load_model(trained / "last.pth"), data)
+    gpu = predict(detr3d.load_model(trained / "last.pth", device="cuda"), data)
+    for token, boxes in cpu.items():
+        for a, b in zip(boxes[:20], gpu[token][:20], strict=True):
+            assert a["detection_name"] == b["detection_name"]
+            assert a["detection_score"] == pytest.approx(b["detection_score"], abs=1e-4)

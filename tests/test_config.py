@@ -146,12 +146,17 @@ def test_the_shipped_files_load():
     r101 = load_config("detr3d_r101_nuscenes.json")
     m, d, t = r101.model, r101.data, r101.train
     assert (m.depth, m.style, m.num_queries, m.num_layers, m.embed_dims) == (101, "caffe", 900, 6, 256)
-    assert (d.dataset, d.image_scale, d.normalization) == ("nuscenes", 1.0, "caffe")
+    assert (d.dataset, d.image_scale, m.normalization, m.stage_with_dcn) == (
+        "nuscenes",
+        1.0,
+        "caffe",
+        (False, False, True, True),
+    )
     assert padded_size(scaled_image_size(d.image_scale)) == (928, 1600)
     assert (t.lr, t.weight_decay, t.backbone_lr_mult, t.grad_clip) == (2e-4, 0.01, 0.1, 35.0)
     assert r101.run.epochs == 24 and t.total_steps == 24 * 28130 // t.batch_size
     r50 = load_config("detr3d_r50_nuscenes")
-    assert (r50.model.depth, r50.model.style, r50.data.normalization) == (50, "pytorch", "pytorch")
+    assert (r50.model.depth, r50.model.style, r50.model.normalization) == (50, "pytorch", "pytorch")
     assert r50.train == r101.train and r50.run.epochs == 24
 
 
@@ -229,3 +234,25 @@ def test_flag_only_train_writes_config_json_and_errors(tmp_path, capsys):
     assert main(["train", "--out", str(out), "--set", "model.nope=1"]) == 2
     assert "model.nope" in capsys.readouterr().err
     assert main(["train", "--out", str(out), "--config", "nonexistent"]) == 2
+
+
+def test_stage_with_dcn_is_four_booleans_from_json(tmp_path):
+    conf = load_config("demo", ["model.depth=50", "model.stage_with_dcn=[false, false, true, true]"])
+    assert conf.model.stage_with_dcn == (False, False, True, True)
+    assert load_config(save_config(conf, tmp_path / "dcn.json")).model == conf.model
+    for bad, message in (
+        ("[true, true]", "stage_with_dcn: expected a list of 4 bool"),
+        ("[1, 0, 0, 0]", "stage_with_dcn"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            load_config("demo", [f"model.stage_with_dcn={bad}"])
+    with pytest.raises(ValueError, match="ResNet-50/101"):
+        load_config("demo", ["model.stage_with_dcn=[false, false, true, true]"])  # the demo's ResNet-18
+
+
+def test_devices_and_normalizations_are_checked_by_name():
+    with pytest.raises(ValueError, match="run.device: expected one of"):
+        load_config("demo", ["run.device=tpu"])
+    with pytest.raises(ValueError, match="model.normalization: expected one of"):
+        load_config("demo", ["model.normalization=bgr"])
+    assert load_config("demo", ["model.normalization=dd3d"]).model.normalization == "dd3d"

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from detr3d.config import DataConfig
+from detr3d.datasets.cbgs import CBGSDataset
 from detr3d.datasets.nuscenes import NuScenesDataset
 from detr3d.datasets.synthetic import SyntheticNuScenes
 
@@ -14,14 +15,15 @@ __all__ = ["DEFAULT_SYNTHETIC_SCALE", "build_dataset"]
 DEFAULT_SYNTHETIC_SCALE = 0.14
 
 
-def build_dataset(
-    data: DataConfig,
-    *,
-    val: bool = False,
-    seed: int = 0,
-) -> Any:
-    """The training split of ``data`` (``val``: its validation split and ``val_samples``). The synthetic
-    dataset is seeded by ``seed``."""
+def build_dataset(data: DataConfig, normalization: str, *, val: bool = False, seed: int = 0) -> Any:
+    """The training split of ``data`` (``val``: its validation split and ``val_samples``), its images in the
+    model's ``normalization``; ``data.cbgs`` resamples the training split (`CBGSDataset`). The synthetic
+    dataset and the CBGS draw are seeded by ``seed``."""
+    dataset = _split(data, normalization, val, seed)
+    return CBGSDataset(dataset, seed) if data.cbgs and not val else dataset
+
+
+def _split(data: DataConfig, normalization: str, val: bool, seed: int) -> Any:
     if data.dataset == "nuscenes":
         if not data.root:
             raise ValueError(
@@ -33,7 +35,7 @@ def build_dataset(
             data.version,
             split,
             image_scale=data.image_scale,
-            normalization=data.normalization or "pytorch",
+            normalization=normalization,
             skip_bad_samples=data.skip_bad_samples,
         )
     split = (data.val_split or "val") if val else (data.split or "train")
@@ -42,4 +44,5 @@ def build_dataset(
         num_samples=data.val_samples if val else data.num_samples,
         image_scale=data.image_scale or DEFAULT_SYNTHETIC_SCALE,
         seed=seed,
+        normalization=normalization,
     )

@@ -231,7 +231,6 @@ class NuScenesDataset(torch.utils.data.Dataset):
         self.split = split if isinstance(split, str) else list(split)
         self.image_scale = None if image_scale is None else float(image_scale)
         self._target_size = None if image_scale is None else scaled_image_size(float(image_scale))
-        self.normalization = normalization if isinstance(normalization, str) else "custom"
         self.normalization = resolve_normalization(normalization)
         self.pad_divisor = pad_divisor
         self.keep_empty_boxes = bool(keep_empty_boxes)

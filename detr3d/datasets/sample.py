@@ -12,7 +12,14 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["NORMALIZATIONS", "Normalization", "collate", "normalize_images", "resolve_normalization"]
+__all__ = [
+    "NORMALIZATIONS",
+    "Normalization",
+    "collate",
+    "normalize_images",
+    "resolve_normalization",
+    "to_device",
+]
 
 
 class Normalization(NamedTuple):
@@ -25,11 +32,13 @@ class Normalization(NamedTuple):
 
 
 #: The named input conventions of pretrained weights:
-#: "pytorch" (torchvision weights; the embedded dataset): RGB, ImageNet mean/std scaled to 0-255;
-#: "caffe" (MSRA / Detectron2 weights, the published DETR3D R101): BGR, mean (103.530, 116.280, 123.675), std 1.
+#: "pytorch" (torchvision weights; models trained here): RGB, ImageNet mean/std scaled to 0-255;
+#: "caffe" (MSRA / Detectron2 weights, the published DETR3D R101): BGR, mean (103.530, 116.280, 123.675), std 1;
+#: "dd3d" (DD3D's VoVNet, the published DETR3D VoVNet-99): BGR, the same mean, std (57.375, 57.120, 58.395).
 NORMALIZATIONS: dict[str, Normalization] = {
     "pytorch": Normalization((123.675, 116.28, 103.53), (58.395, 57.12, 57.375), False),
     "caffe": Normalization((103.530, 116.280, 123.675), (1.0, 1.0, 1.0), True),
+    "dd3d": Normalization((103.530, 116.280, 123.675), (57.375, 57.120, 58.395), True),
 }
 
 
@@ -83,3 +92,13 @@ def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
         "gt_attributes": [s["gt_attributes"] for s in samples],
         "meta": [s["meta"] for s in samples],
     }
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """A `collate` batch with its tensors (images, lidar2img, the per-sample gt) on ``device``."""
+    if batch["images"].device == device:
+        return batch
+    out = dict(batch, images=batch["images"].to(device), lidar2img=batch["lidar2img"].to(device))
+    for key in ("gt_boxes", "gt_labels", "gt_attributes"):
+        out[key] = [t.to(device) for t in batch[key]]
+    return out

@@ -14,7 +14,7 @@ from torch import nn
 from tqdm import tqdm
 
 from detr3d.boxes import POST_CENTER_RANGE, boxes_to_result_dicts, decode_predictions
-from detr3d.datasets.sample import collate
+from detr3d.datasets.sample import collate, to_device
 from detr3d.evaluation.metric import evaluate, evaluate_subset
 from detr3d.geometry import lidar_to_global
 
@@ -67,12 +67,19 @@ def _infer(
     """Per sample: (meta, decoded detections per layer (last only unless all_layers), sample extras)."""
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     try:
         for batch in tqdm(_loader(dataset, batch_size, num_workers), disable=not progress, desc="inference"):
-            outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+            inputs = to_device(batch, device)
+            outputs = model(inputs["images"], inputs["lidar2img"], inputs["image_size"])
             chosen = outputs if all_layers else outputs[-1:]
-            per_layer = [
-                decode_predictions(o["cls_logits"], o["box_code"], max_num, None, post_center_range)
+            per_layer = [  # decoded on the model's device, read on the CPU
+                [
+                    {k: v.cpu() for k, v in det.items()}
+                    for det in decode_predictions(
+                        o["cls_logits"], o["box_code"], max_num, None, post_center_range
+                    )
+                ]
                 for o in chosen
             ]
             for b, meta in enumerate(batch["meta"]):

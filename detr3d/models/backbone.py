@@ -5,6 +5,9 @@ with ``conv1/bn1/conv2/bn2[/conv3/bn3]`` and ``downsample.0/.1``) minus the clas
 ``resnet*.pth`` file (including its ``fc.*`` and ``num_batches_tracked`` entries) loads with ``strict=True``.
 mmdet's ResNet uses the same names, so DETR3D's ``img_backbone.*`` keys map on by stripping the prefix.
 Freezing follows mmdet: ``frozen_stages`` stops gradients and keeps those modules in eval mode.
+``stage_with_dcn`` makes every Bottleneck ``conv2`` of a stage a DCNv2 layer (`ModulatedDeformConv2dPack`,
+mmdet 2.x ``dcn=dict(type="DCNv2", deform_groups=1, fallback_on_stride=False)``), adding the checkpoint's
+``layerX.Y.conv2.conv_offset.{weight,bias}`` keys next to ``layerX.Y.conv2.weight``.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from detr3d.models.dcn import ModulatedDeformConv2dPack
 
 __all__ = ["FrozenBatchNorm2d", "ResNet"]
 
@@ -86,8 +91,12 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str) -> None:
+    def __init__(
+        self, inplanes: int, planes: int, stride: int, norm: str, style: str, dcn: bool = False
+    ) -> None:
         super().__init__()
+        if dcn:
+            raise ValueError("stage_with_dcn: DCN is implemented for Bottleneck blocks (depth 50, 101) only")
         self.conv1 = nn.Conv2d(inplanes, planes, 3, stride=stride, padding=1, bias=False)
         self.bn1 = _norm(norm, planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
@@ -107,17 +116,27 @@ class Bottleneck(nn.Module):
 
     style "pytorch" puts the stride in the 3x3 ``conv2`` (torchvision, "ResNet v1.5"); "caffe" puts it in
     the first 1x1 ``conv1`` (original MSRA/Detectron weights, used by the DETR3D R101 config).
+    With ``dcn``, ``conv2`` is a DCNv2 layer with conv2's stride (mmdet's ``fallback_on_stride=False``: also the
+    stage's strided first block in pytorch style).
     """
 
     expansion = 4
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str) -> None:
+    def __init__(
+        self, inplanes: int, planes: int, stride: int, norm: str, style: str, dcn: bool = False
+    ) -> None:
         super().__init__()
         stride_1x1, stride_3x3 = (stride, 1) if style == "caffe" else (1, stride)
         outplanes = planes * self.expansion
         self.conv1 = nn.Conv2d(inplanes, planes, 1, stride=stride_1x1, bias=False)
         self.bn1 = _norm(norm, planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride_3x3, padding=1, bias=False)
+        self.conv2: nn.Module
+        if dcn:
+            self.conv2 = ModulatedDeformConv2dPack(
+                planes, planes, 3, stride=stride_3x3, padding=1, dilation=1, deform_groups=1, bias=False
+            )
+        else:
+            self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride_3x3, padding=1, bias=False)
         self.bn2 = _norm(norm, planes)
         self.conv3 = nn.Conv2d(planes, outplanes, 1, bias=False)
         self.bn3 = _norm(norm, outplanes)
@@ -153,6 +172,9 @@ class ResNet(nn.Module):
             batch statistics untouched); its affine parameters still train unless frozen by ``frozen_stages``.
         style: "pytorch" or "caffe" stride placement in Bottleneck (no effect on BasicBlock); pair it with
             the input convention of `detr3d.datasets.sample.NORMALIZATIONS`.
+        stage_with_dcn: per stage (layer1..layer4), make every Bottleneck ``conv2`` a DCNv2
+            `ModulatedDeformConv2dPack` (deform_groups 1, no bias; mmdet's ``fallback_on_stride=False``).
+            The published DETR3D R101 uses (False, False, True, True). Not available for depth 18/34.
     """
 
     def __init__(
@@ -163,6 +185,7 @@ class ResNet(nn.Module):
         norm: str = "frozen",
         norm_eval: bool = True,
         style: str = "pytorch",
+        stage_with_dcn: Sequence[bool] = (False, False, False, False),
     ) -> None:
         super().__init__()
         if depth not in _ARCH:
@@ -176,12 +199,20 @@ class ResNet(nn.Module):
             raise ValueError(f"out_indices: expected distinct values in 0..3, got {out_indices!r}")
         if frozen_stages not in range(-1, 5):
             raise ValueError(f"frozen_stages: expected -1..4, got {frozen_stages!r}")
+        dcn_stages = tuple(stage_with_dcn)
+        if len(dcn_stages) != 4 or not all(isinstance(v, bool) for v in dcn_stages):
+            raise ValueError(f"stage_with_dcn: expected 4 booleans (layer1..layer4), got {stage_with_dcn!r}")
+        if any(dcn_stages) and _ARCH[depth][0] != "bottleneck":
+            raise ValueError(
+                f"stage_with_dcn: DCN needs Bottleneck blocks (depth 50, 101), got depth {depth}"
+            )
         self.depth = depth
         self.out_indices = tuple(sorted(indices))
         self.frozen_stages = frozen_stages
         self.norm = norm
         self.norm_eval = norm_eval
         self.style = style
+        self.stage_with_dcn = dcn_stages
 
         kind, blocks = _ARCH[depth]
         block = BasicBlock if kind == "basic" else Bottleneck
@@ -195,7 +226,7 @@ class ResNet(nn.Module):
             stride = 1 if i == 0 else 2
             layers = []
             for j in range(n):
-                layers.append(block(inplanes, planes, stride if j == 0 else 1, norm, style))
+                layers.append(block(inplanes, planes, stride if j == 0 else 1, norm, style, dcn_stages[i]))
                 inplanes = planes * block.expansion
             self.add_module(f"layer{i + 1}", nn.Sequential(*layers))
             self._stage_channels.append(inplanes)
@@ -211,13 +242,19 @@ class ResNet(nn.Module):
         return [self._stage_channels[i] for i in self.out_indices]
 
     def _init_weights(self) -> None:
-        """torchvision's init: kaiming-normal (fan_out, relu) convs; BatchNorm weight 1, bias 0."""
+        """torchvision's init: kaiming-normal (fan_out, relu) convs; BatchNorm weight 1, bias 0.
+
+        A DCN ``conv2`` gets the same kaiming weight as the plain one and a zero ``conv_offset`` (mmdet).
+        """
         for m in self.modules():
-            if isinstance(m, nn.Conv2d):
+            if isinstance(m, (nn.Conv2d, ModulatedDeformConv2dPack)):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+        for m in self.modules():
+            if isinstance(m, ModulatedDeformConv2dPack):
+                m.zero_offsets()
 
     def _frozen_modules(self) -> list[nn.Module]:
         if self.frozen_stages < 0:

@@ -15,7 +15,9 @@ from detr3d.boxes import POST_CENTER_RANGE, decode_predictions
 from detr3d.classes import CLASSES
 from detr3d.config import ModelConfig
 from detr3d.datasets.rig import CAM_NAMES
+from detr3d.datasets.sample import NORMALIZATIONS
 from detr3d.models.backbone import ResNet
+from detr3d.models.vovnet import VoVNet
 from detr3d.models.dense_head import CentreHeatmapHead
 from detr3d.models.head import Detr3DHead, Sampler
 from detr3d.models.neck import FPN
@@ -142,13 +144,10 @@ class Detr3D(nn.Module):
         )
 
 
-def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:
-    """The `Detr3D` of a `ModelConfig`, in train mode: ResNet-``depth`` (all four stages) -> FPN
-    (start_level=1, 4 levels, ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries``
-    learned queries plus ``num_proposals`` from the dense head's peaks); ``dense_head`` adds the auxiliary
-    `CentreHeatmapHead` on the stride-8 level; ``reference_init="uniform"`` spreads the learned query priors
-    over the BEV range (`spread_reference_points`). ``sampler`` swaps the head's sampling op (None: the
-    fused `detr3d_ops.feature_sampling`; benchmarks pass the reference chain)."""
+def _backbone(config: ModelConfig) -> ResNet | VoVNet:
+    if config.backbone == "vovnet":
+        norm = "batch" if config.norm == "batch" else "frozen"
+        return VoVNet("V-99-eSE", frozen_stages=config.frozen_stages, norm=norm, norm_eval=config.norm_eval)
     backbone = ResNet(
         config.depth,
         out_indices=(0, 1, 2, 3),
@@ -157,7 +156,21 @@ def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:
         style=config.style,
     )
     backbone.norm_eval = config.norm_eval
-    neck = FPN(backbone.out_channels, out_channels=config.embed_dims, start_level=1, num_outs=4)
+    return backbone
+
+
+def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:
+    """The `Detr3D` of a `ModelConfig`, in train mode: the backbone (ResNet-``depth`` with DCNv2 in the
+    ``stage_with_dcn`` stages, or VoVNet-99-eSE) -> FPN (4 levels, ``embed_dims`` channels) -> head (``num_layers`` layers, ``num_queries``
+    learned queries plus ``num_proposals`` from the dense head's peaks); ``dense_head`` adds the auxiliary
+    `CentreHeatmapHead` on the stride-8 level; ``reference_init="uniform"`` spreads the learned query priors
+    over the BEV range (`spread_reference_points`). ``sampler`` swaps the head's sampling op (None: the
+    fused `detr3d_ops.feature_sampling`; benchmarks pass the reference chain)."""
+    backbone = _backbone(config)
+    # ResNet: strides 8-32 of the last three stages plus an extra stride-64 conv (start_level=1); VoVNet:
+    # its four stages, strides 4-32, as the published VoVNet model's FPN (start_level=0, no extra conv).
+    start_level = 0 if config.backbone == "vovnet" else 1
+    neck = FPN(backbone.out_channels, out_channels=config.embed_dims, start_level=start_level, num_outs=4)
     head = Detr3DHead(
         num_classes=len(CLASSES),
         num_queries=config.num_queries,
@@ -169,8 +182,12 @@ def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:
         sampler=sampler,
         num_proposals=config.num_proposals,
     )
-    dense = CentreHeatmapHead(config.embed_dims, len(CLASSES)) if config.dense_head else None
+    stride8 = 1 - start_level  # the dense head reads the stride-8 level
+    dense = CentreHeatmapHead(config.embed_dims, len(CLASSES), level=stride8) if config.dense_head else None
     model = Detr3D(backbone, neck, head, dense_head=dense)
+    model.normalization = NORMALIZATIONS[
+        config.normalization
+    ]  # what every input image must be normalised with
     if config.reference_init == "uniform":
         spread_reference_points(model.head)
     return model.train()

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from detr3d.config import TrainConfig
-from detr3d.datasets.sample import collate
+from detr3d.datasets.sample import collate, to_device
 from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.dense_head import DenseCriterion
 from detr3d.models.loss import SetCriterion
@@ -38,11 +38,12 @@ def seconds_per_step(
     optimizer = build_optimizer(probe, TrainConfig())
     augment = augmentation or TrainAugmentation.default(False, False)
     params = [p for group in optimizer.param_groups for p in group["params"]]
+    device = params[0].device
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
         batch = collate([dataset[(i * batch_size + j) % len(dataset)] for j in range(batch_size)])
-        batch = augment(batch, torch.Generator().manual_seed(i))
+        batch = to_device(augment(batch, torch.Generator().manual_seed(i)), device)
         losses = losses_of(forward(probe, batch, precision), batch, criteria)
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()

@@ -24,6 +24,7 @@ __all__ = [
     "dataset_info",
     "load_checkpoint",
     "load_model",
+    "resolve_device",
     "model_from_checkpoint",
     "save_checkpoint",
     "save_model",
@@ -97,10 +98,19 @@ def model_from_checkpoint(path: str | os.PathLike) -> tuple[Detr3D, dict[str, An
     return model.eval(), ckpt
 
 
+def resolve_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch.device; a clear error naming it when it is CUDA and no GPU is usable."""
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {str(device)!r} asked for, but this torch build sees no CUDA GPU")
+    return device
+
+
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> Detr3D:
     """Any detr3d checkpoint (trained here or converted by ``detr3d convert-checkpoint``) -> the model on
-    ``device``, in eval mode."""
-    return model_from_checkpoint(path)[0].to(device)
+    ``device``, in eval mode, with the input normalisation its weights expect as ``model.normalization``
+    (a `detr3d.datasets.sample.Normalization`)."""
+    return model_from_checkpoint(path)[0].to(resolve_device(device))
 
 
 def dataset_info(dataset: Any) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from torch import nn
 from tqdm import tqdm
 
 from detr3d.config import ModelConfig, TrainConfig
-from detr3d.datasets.sample import collate
+from detr3d.datasets.sample import collate, to_device
 from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.dense_head import DenseCriterion
 from detr3d.models.loss import SetCriterion
@@ -211,6 +211,7 @@ def train(
     reason, loss_value, window_samples, window_s, step_s = "completed", math.nan, 0, 0.0, None
     session_s, session_steps, refit_at = 0.0, 0, 10  # this call's training (the budget counts it only)
     model.train()
+    device = next(model.parameters()).device
     batches = iter(_loader(dataset, cfg, progress.samples_seen))
     try:
         while progress.step < cfg.total_steps:
@@ -221,7 +222,7 @@ def train(
             t0 = time.perf_counter()
             batch = next(batches)
             aug_parts = (cfg.seed, progress.step, 2) + ((ctx.rank,) if ctx.enabled else ())
-            batch = augment(batch, torch.Generator().manual_seed(mix(*aug_parts)))
+            batch = to_device(augment(batch, torch.Generator().manual_seed(mix(*aug_parts))), device)
             result = train_step(
                 forward_model,
                 batch,

@@ -17,7 +17,7 @@ from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.detector import Detr3D, build_model
 from detr3d.training import distributed
 from detr3d.training.budget import seconds_per_step
-from detr3d.training.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint
+from detr3d.training.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint, resolve_device
 from detr3d.training.loop import train
 
 __all__ = ["resume_config", "run_training"]
@@ -51,13 +51,13 @@ def run_training(
     cfg = config.train
     if quiet:
         cfg = dataclasses.replace(cfg, progress=False)
-    dataset = build_dataset(config.data, seed=cfg.seed)
+    dataset = build_dataset(config.data, config.model.normalization, seed=cfg.seed)
     if config.run.epochs is not None:
         cfg = dataclasses.replace(
             cfg, total_steps=max(1, math.ceil(config.run.epochs * len(dataset) / cfg.batch_size))
         )
     torch.manual_seed(cfg.seed)
-    model = build_model(config.model)
+    model = build_model(config.model).to(resolve_device(config.run.device))
     budget = config.run.time_budget_s
     fit = config.run.fit_schedule_to_budget and not resume
     if fit:

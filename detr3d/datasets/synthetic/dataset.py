@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -17,7 +18,7 @@ import torch
 from detr3d.boxes import PC_RANGE
 from detr3d.classes import ATTRIBUTES, CLASSES, attribute_from_speed
 from detr3d.datasets.rig import CAM_NAMES, camera_rig
-from detr3d.datasets.sample import normalize_images
+from detr3d.datasets.sample import normalize_images, resolve_normalization
 from detr3d.datasets.synthetic.render import render, rig_cameras
 from detr3d.datasets.synthetic.scene import FRAME_DT_US, Scene, ego_to_global, frame_boxes, generate_scene
 
@@ -61,6 +62,7 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
         image_scale: float = 0.14,
         seed: int = 0,
         samples_per_scene: int = 10,
+        normalization: str | Sequence[Any] = "pytorch",
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"split: expected one of {tuple(SPLITS)}, got {split!r}")
@@ -84,9 +86,14 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
             raise ValueError(f"samples_per_scene: expected a positive int, got {samples_per_scene!r}")
         self.split, self.num_samples, self.image_scale = split, int(num_samples), float(image_scale)
         self.seed, self.samples_per_scene = int(seed), int(samples_per_scene)
+        self.normalization = resolve_normalization(normalization)
         self.rig = camera_rig(self.image_scale)
         self._cams = rig_cameras(self.rig)
         self.lidar2img = torch.from_numpy(self.rig.lidar2img.astype(np.float32))
+
+    def normalize(self, raw: np.ndarray, padded: tuple[int, int]) -> torch.Tensor:
+        """uint8 RGB (N, h, w, 3) -> float32 (N, 3, H, W) in this dataset's normalisation, zero-padded."""
+        return normalize_images(raw, padded, self.normalization)
 
     def __len__(self) -> int:
         return self.num_samples
@@ -201,7 +208,7 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
         """The contract sample: images, image_size, lidar2img, gt_boxes, gt_labels, gt_attributes, meta."""
         rendered = self.render_sample(index)
         return {
-            "images": normalize_images(rendered["images_uint8"], rendered["image_size"]),
+            "images": self.normalize(rendered["images_uint8"], rendered["image_size"]),
             "image_size": rendered["image_size"],
             "lidar2img": rendered["lidar2img"],
             "gt_boxes": rendered["gt_boxes"],

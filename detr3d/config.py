@@ -5,7 +5,8 @@ schedule, and run settings, read from and written to JSON.
   (``run``), composed by `Config`. Each dataclass checks its own values (`__post_init__`), so a config is
   valid however it was made; checkpoints store the sections as dicts and rebuild them here.
 - The shipped files live in ``detr3d/configs/`` (`shipped_configs`): ``demo`` (the CPU demo: the only
-  definition of ``detr3d demo``), ``detr3d_r50_nuscenes`` and ``detr3d_r101_nuscenes`` (the paper's).
+  definition of ``detr3d demo``), ``detr3d_r50_nuscenes`` (the paper's schedule on R50) and the three
+  published models, ``detr3d_r101_dcn``, ``detr3d_r101_dcn_cbgs`` and ``detr3d_vovnet99_trainval``.
 - `load_config(path_or_name, overrides)`: a JSON file (or a shipped name) plus ``SECTION.KEY=VALUE``
   overrides (`parse_override`: the value is a JSON literal, else a string). Keys a file leaves out keep the
   dataclass defaults. Unknown keys and wrong types are a ``ValueError`` naming the dotted key.

@@ -4,8 +4,7 @@ Source layout (``Detr3D`` = mmdet3d ``MVXTwoStageDetector`` with ``img_backbone`
 ``pts_bbox_head``; mmcv ``BaseTransformerLayer`` / ``MultiheadAttention`` / ``FFN`` naming), for decoder layer
 ``N`` and prediction branch ``i``::
 
-    img_backbone.<torchvision ResNet names>            -> backbone.<same>   (mmdet ResNet == torchvision names)
-    img_backbone.layer{3,4}.*.conv2.conv_offset.*      -> NOT MAPPED (DCNv2 offsets/masks of the R101-DCN model)
+    img_backbone.<mmdet ResNet / DD3D VoVNet names>    -> backbone.<same>   (incl. DCNv2 conv2.conv_offset.*)
     img_neck.lateral_convs.{i}.conv.{weight,bias}      -> neck.lateral_convs.{i}.{weight,bias}
     img_neck.fpn_convs.{i}.conv.{weight,bias}          -> neck.fpn_convs.{i}.{weight,bias}
     pts_bbox_head.query_embedding.weight   (Q, 2C)     -> head.query_embedding.weight   (first C: query_pos)
@@ -48,10 +47,11 @@ itself did not change between the versions (x right / y forward / z up of the LI
 box parametrisation, and velocity was always the global velocity rotated into that frame (not relative to
 the heading), so predicted velocities keep their meaning.
 
-Deformable convolutions: the R101 model has DCNv2 in the 3x3 ``conv2`` of layer3 and layer4. Their
-``conv2.weight`` maps onto the plain convs of `detr3d.models.backbone.ResNet`; the ``conv2.conv_offset.*`` keys are
-reported as not mapped, and the converted network is then NOT equivalent to the original (zero offsets and
-unit masks replace the learned ones). Any other key that has no mapping is an error.
+Backbones: ResNet-18/34/50/101 (mmdet's names are torchvision's), with DCNv2 (`detr3d.models.dcn`) in
+every stage whose ``conv2`` has a ``conv_offset`` (the R101: layer3 and layer4), and DD3D's VoVNetV2-99-eSE
+(`detr3d.models.vovnet`, recognised by its ``stem.stem_1/conv.weight``). The inferred model config records
+the normalisation the weights expect: "caffe" for caffe-style ResNets, "pytorch" for pytorch-style ones,
+"dd3d" for the VoVNet. Any key that has no mapping is an error.
 """
 
 from __future__ import annotations
@@ -95,7 +95,6 @@ ORIGINAL_CLASSES: tuple[str, ...] = (
 BOX_CONVENTIONS: tuple[str, ...] = ("mmdet3d-v0.17", "mmdet3d-v1.0", "detr3d")
 
 _IGNORED = {"pts_bbox_head.code_weights": "loss weights of the box code (not part of the network)"}
-_DCN = re.compile(r"^img_backbone\.layer\d+\.\d+\.conv2\.conv_offset\.(weight|bias)$")
 
 # (source pattern, target template) in order; the first match wins.
 _RULES: tuple[tuple[re.Pattern[str], str], ...] = tuple(
@@ -185,10 +184,9 @@ class ConversionReport:
         if self.ignored:
             lines.append(f"ignored (not network weights): {sorted(self.ignored)}")
         if self.not_mapped:
-            dcn = [k for k in self.not_mapped if _DCN.match(k)]
             lines.append(
-                f"NOT mapped: {len(self.not_mapped)} keys ({len(dcn)} deformable-conv offsets, e.g. "
-                f"{sorted(self.not_mapped)[0]}); the converted model is NOT equivalent to the source"
+                f"NOT mapped: {len(self.not_mapped)} keys, e.g. {sorted(self.not_mapped)[0]}; the converted "
+                "model is NOT equivalent to the source"
             )
         lines.extend(self.notes)
         return "\n".join(lines)
@@ -249,8 +247,38 @@ def _infer_depth(state: Mapping[str, Any]) -> int:
             return depth
     raise ConversionError(
         f"backbone: blocks per stage {tuple(counts)} ({'bottleneck' if bottleneck else 'basic'}) match no "
-        f"ResNet-18/34/50/101 (only ResNet backbones convert; the VoVNet checkpoint does not)"
+        "ResNet-18/34/50/101, and it is not the VoVNet-99 (no backbone.stem.stem_1/conv.weight)"
     )
+
+
+def _infer_backbone(state: Mapping[str, Any], style: str | None) -> dict[str, Any]:
+    """The backbone part of the model config: VoVNet-99 (DD3D's, as the published VoVNet model's config:
+    BatchNorm in eval mode, stem and stage2 frozen) or a ResNet with DCNv2 where the keys have offsets."""
+    if "backbone.stem.stem_1/conv.weight" in state:
+        return {
+            "backbone": "vovnet",
+            "frozen_stages": 1,
+            "norm": "batch",
+            "norm_eval": True,
+            "normalization": "dd3d",
+        }
+    depth = _infer_depth(state)
+    if style is None:
+        style = "caffe" if depth == 101 else "pytorch"
+    dcn = tuple(
+        any(re.match(rf"^backbone\.layer{stage}\.\d+\.conv2\.conv_offset\.weight$", k) for k in state)
+        for stage in range(1, 5)
+    )
+    return {
+        "backbone": "resnet",
+        "depth": depth,
+        "stage_with_dcn": dcn,
+        "frozen_stages": 1,
+        "norm": "frozen",
+        "norm_eval": True,
+        "style": style,
+        "normalization": "caffe" if style == "caffe" else "pytorch",
+    }
 
 
 def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[str, Any]:
@@ -269,19 +297,11 @@ def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[
         raise ConversionError(
             f"attention_weights: {attn_w.shape[0]} rows are not 6 cameras x 4 levels x points"
         )
-    depth = _infer_depth(state)
-    if style is None:
-        style = "caffe" if depth == 101 else "pytorch"
     config = {
-        "depth": depth,
+        **_infer_backbone(state, style),
         "num_queries": int(query.shape[0]),
         "num_layers": layers,
         "embed_dims": embed,
-        "frozen_stages": 1,
-        "norm": "frozen",
-        "norm_eval": True,
-        "style": style,
-        "normalization": "caffe" if style == "caffe" else "pytorch",
     }
     num_points = int(attn_w.shape[0]) // (num_cams * num_levels)
     if num_points != 1:
@@ -359,11 +379,6 @@ def convert_checkpoint(
         if key in _IGNORED:
             report.ignored[key] = _IGNORED[key]
             continue
-        if _DCN.match(key):
-            report.not_mapped[key] = (
-                "deformable-conv (DCNv2) offset/mask branch; detr3d's ResNet has plain convs"
-            )
-            continue
         for pattern, template in _RULES:
             if pattern.match(key):
                 target = pattern.sub(template, key)
@@ -393,10 +408,10 @@ def convert_checkpoint(
         elif _REG_LAST.match(key):
             out[key] = convert_box_code_rows(out[key], box_convention)
     report.model_config = _infer_config(out, style)
+    try:
+        ModelConfig(**report.model_config)
+    except ValueError as err:  # e.g. deformable convs in a ResNet-18's basic blocks
+        raise ConversionError(f"the source network has no detr3d equivalent: {err}") from err
     _check_against_model(out, report.model_config)
-    if report.not_mapped:
-        report.notes.append(
-            "the source backbone uses deformable convolutions; their offsets are dropped, so expect lower "
-            "accuracy than published"
-        )
+
     return out, report

@@ -157,7 +157,9 @@ class OriginalConfig:
 
     def __post_init__(self) -> None:
         if self.depth not in _BLOCKS:
-            raise ValueError(f"depth: expected one of {sorted(_BLOCKS)} (Bottleneck ResNets), got {self.depth}")
+            raise ValueError(
+                f"depth: expected one of {sorted(_BLOCKS)} (Bottleneck ResNets), got {self.depth}"
+            )
         if self.style not in ("pytorch", "caffe"):
             raise ValueError(f"style: expected 'pytorch' or 'caffe', got {self.style!r}")
         if self.embed_dims % self.num_heads:
@@ -186,8 +188,10 @@ def config_from_state_dict(
     depth = next((d for d, b in _BLOCKS.items() if tuple(counts) == b), None)
     if depth is None:
         raise ValueError(f"img_backbone: blocks per stage {tuple(counts)} match no ResNet-50/101")
-    dcn = tuple(any(re.match(rf"^img_backbone\.layer{s}\.\d+\.conv2\.conv_offset\.", k) for k in sd)
-                for s in range(1, 5))
+    dcn = tuple(
+        any(re.match(rf"^img_backbone\.layer{s}\.\d+\.conv2\.conv_offset\.", k) for k in sd)
+        for s in range(1, 5)
+    )
     query = sd["pts_bbox_head.query_embedding.weight"]
     prefix = "pts_bbox_head.transformer.decoder.layers."
     layers = {int(m.group(1)) for k in sd if (m := re.match(rf"^{re.escape(prefix)}(\d+)\.", k))}
@@ -295,11 +299,13 @@ def modulated_deform_conv2d(
     the columns (C * K rows, c-major) are multiplied by ``weight.view(O, C * K)``; then the bias.
     """
     B, C, H, W = x.shape
-    O, _, kh, kw = weight.shape
+    out_ch, _, kh, kw = weight.shape
     Ho = (H + 2 * padding - (dilation * (kh - 1) + 1)) // stride + 1
     Wo = (W + 2 * padding - (dilation * (kw - 1) + 1)) // stride + 1
     if offset.shape != (B, 2 * kh * kw, Ho, Wo) or mask.shape != (B, kh * kw, Ho, Wo):
-        raise ValueError(f"offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not fit output {Ho}x{Wo}")
+        raise ValueError(
+            f"offset {tuple(offset.shape)} / mask {tuple(mask.shape)} do not fit output {Ho}x{Wo}"
+        )
     h_in = (torch.arange(Ho, dtype=x.dtype) * stride - padding).view(1, Ho, 1)
     w_in = (torch.arange(Wo, dtype=x.dtype) * stride - padding).view(1, 1, Wo)
     columns = []
@@ -312,15 +318,13 @@ def modulated_deform_conv2d(
             val = _im2col_bilinear(x, h_im, w_im) * inside.unsqueeze(1).to(x.dtype)
             columns.append(val * mask[:, k].unsqueeze(1))
     cols = torch.stack(columns, 2).reshape(B, C * kh * kw, Ho * Wo)  # row c * K + k, as c_col = c_im * K + k
-    out = torch.matmul(weight.reshape(O, C * kh * kw), cols).view(B, O, Ho, Wo)
+    out = torch.matmul(weight.reshape(out_ch, C * kh * kw), cols).view(B, out_ch, Ho, Wo)
     if bias is not None:
         out = out + bias.view(1, -1, 1, 1)
     return out
 
 
-def _dcn_pack(
-    x: Tensor, sd: Mapping[str, Tensor], prefix: str, stride: int, trace: dict | None
-) -> Tensor:
+def _dcn_pack(x: Tensor, sd: Mapping[str, Tensor], prefix: str, stride: int, trace: dict | None) -> Tensor:
     """ModulatedDeformConv2dPack.forward (kernel 3, padding = dilation = 1, bias=False)."""
     out = F.conv2d(x, sd[prefix + ".conv_offset.weight"], sd[prefix + ".conv_offset.bias"], stride, 1)
     o1, o2, mask = torch.chunk(out, 3, dim=1)
@@ -349,7 +353,9 @@ def _bottleneck(
     out = F.relu(_batch_norm(out, sd, p + ".bn2"))
     out = _batch_norm(F.conv2d(out, sd[p + ".conv3.weight"], None), sd, p + ".bn3")
     if p + ".downsample.0.weight" in sd:
-        identity = _batch_norm(F.conv2d(x, sd[p + ".downsample.0.weight"], None, stride), sd, p + ".downsample.1")
+        identity = _batch_norm(
+            F.conv2d(x, sd[p + ".downsample.0.weight"], None, stride), sd, p + ".downsample.1"
+        )
     return F.relu(out + identity)
 
 
@@ -373,25 +379,47 @@ def _fpn(inputs: Sequence[Tensor], sd: Mapping[str, Tensor], num_outs: int = 4) 
     start_level = 1
     used = len(inputs) - start_level
     laterals = [
-        F.conv2d(inputs[i + start_level], sd[f"img_neck.lateral_convs.{i}.conv.weight"],
-                 sd[f"img_neck.lateral_convs.{i}.conv.bias"])
+        F.conv2d(
+            inputs[i + start_level],
+            sd[f"img_neck.lateral_convs.{i}.conv.weight"],
+            sd[f"img_neck.lateral_convs.{i}.conv.bias"],
+        )
         for i in range(used)
     ]
     for i in range(used - 1, 0, -1):
         prev_shape = laterals[i - 1].shape[2:]
         laterals[i - 1] = laterals[i - 1] + F.interpolate(laterals[i], size=prev_shape, mode="nearest")
     outs = [
-        F.conv2d(laterals[i], sd[f"img_neck.fpn_convs.{i}.conv.weight"], sd[f"img_neck.fpn_convs.{i}.conv.bias"],
-                 1, 1)
+        F.conv2d(
+            laterals[i],
+            sd[f"img_neck.fpn_convs.{i}.conv.weight"],
+            sd[f"img_neck.fpn_convs.{i}.conv.bias"],
+            1,
+            1,
+        )
         for i in range(used)
     ]
     if num_outs > len(outs):
         extra_source = outs[-1]  # 'on_output'
-        outs.append(F.conv2d(extra_source, sd[f"img_neck.fpn_convs.{used}.conv.weight"],
-                             sd[f"img_neck.fpn_convs.{used}.conv.bias"], 2, 1))
+        outs.append(
+            F.conv2d(
+                extra_source,
+                sd[f"img_neck.fpn_convs.{used}.conv.weight"],
+                sd[f"img_neck.fpn_convs.{used}.conv.bias"],
+                2,
+                1,
+            )
+        )
         for i in range(used + 1, num_outs):  # relu_before_extra_convs (empty range for num_outs=4)
-            outs.append(F.conv2d(F.relu(outs[-1]), sd[f"img_neck.fpn_convs.{i}.conv.weight"],
-                                 sd[f"img_neck.fpn_convs.{i}.conv.bias"], 2, 1))
+            outs.append(
+                F.conv2d(
+                    F.relu(outs[-1]),
+                    sd[f"img_neck.fpn_convs.{i}.conv.weight"],
+                    sd[f"img_neck.fpn_convs.{i}.conv.bias"],
+                    2,
+                    1,
+                )
+            )
     return outs
 
 
@@ -593,8 +621,15 @@ def _head(
     intermediate, intermediate_reference_points = [], []
     for lid in range(cfg.num_layers):
         output = _decoder_layer(
-            output, query_pos, mlvl_feats, reference_points, sd,
-            f"pts_bbox_head.transformer.decoder.layers.{lid}", cfg, lidar2img, img_shape,
+            output,
+            query_pos,
+            mlvl_feats,
+            reference_points,
+            sd,
+            f"pts_bbox_head.transformer.decoder.layers.{lid}",
+            cfg,
+            lidar2img,
+            img_shape,
         )
         output = output.permute(1, 0, 2)
         tmp = _reg_branch(output, sd, reg[lid], cfg.num_reg_fcs)
@@ -810,7 +845,9 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
     C = config.embed_dims
     in_channels = [256, 512, 1024, 2048]
     for i, cin in enumerate(in_channels[1:]):
-        sd[f"img_neck.lateral_convs.{i}.conv.weight"] = init.normal(C, cin, 1, 1, std=math.sqrt(3.0 / (cin + C)))
+        sd[f"img_neck.lateral_convs.{i}.conv.weight"] = init.normal(
+            C, cin, 1, 1, std=math.sqrt(3.0 / (cin + C))
+        )
         sd[f"img_neck.lateral_convs.{i}.conv.bias"] = init.normal(C, std=0.1)
     for i in range(config.num_levels):
         sd[f"img_neck.fpn_convs.{i}.conv.weight"] = init.normal(C, C, 3, 3, std=math.sqrt(1.0 / (9 * C)))
@@ -842,7 +879,9 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
             _put_linear(sd, f"{p}.{3 * i}", C, C, init)
             _put_ln(sd, f"{p}.{3 * i + 1}", C, init)
         _put_linear(sd, f"{p}.{3 * config.num_reg_fcs}", config.num_classes, C, init)
-        sd[f"{p}.{3 * config.num_reg_fcs}.bias"] = init.normal(config.num_classes, std=0.5, mean=-math.log(99.0))
+        sd[f"{p}.{3 * config.num_reg_fcs}.bias"] = init.normal(
+            config.num_classes, std=0.5, mean=-math.log(99.0)
+        )
     for n in range(config.num_layers):
         p = f"{head}.reg_branches.{n}"
         for i in range(config.num_reg_fcs):

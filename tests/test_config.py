@@ -140,10 +140,21 @@ def test_bad_files_are_clear_errors(tmp_path):
 
 
 def test_the_shipped_files_load():
-    assert {"demo", "detr3d_r101_nuscenes", "detr3d_r50_nuscenes"} <= set(shipped_configs())
+    published = {"detr3d_r101_dcn", "detr3d_r101_dcn_cbgs", "detr3d_vovnet99_trainval"}
+    assert {"demo", "detr3d_r50_nuscenes", *published} <= set(shipped_configs())
+    for name in published:  # each names its checkpoint and the paper's number
+        assert ".pth" in load_config(name).description and "NDS 0.4" in load_config(name).description
+    cbgs, vov = load_config("detr3d_r101_dcn_cbgs"), load_config("detr3d_vovnet99_trainval")
+    assert cbgs.data.cbgs and cbgs.model == load_config("detr3d_r101_dcn").model
+    assert (vov.model.backbone, vov.model.normalization, vov.data.split, vov.data.cbgs) == (
+        "vovnet",
+        "dd3d",
+        "all",
+        True,
+    )
     for name in shipped_configs():
         assert isinstance(load_config(name), Config)
-    r101 = load_config("detr3d_r101_nuscenes.json")
+    r101 = load_config("detr3d_r101_dcn.json")
     m, d, t = r101.model, r101.data, r101.train
     assert (m.depth, m.style, m.num_queries, m.num_layers, m.embed_dims) == (101, "caffe", 900, 6, 256)
     assert (d.dataset, d.image_scale, m.normalization, m.stage_with_dcn) == (

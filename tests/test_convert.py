@@ -138,7 +138,9 @@ def converted():
 def test_loads_strictly_and_infers_the_config(converted):
     sd, new, report, model = converted
     assert report.model_config == {
+        "backbone": "resnet",
         "depth": 18,
+        "stage_with_dcn": (False, False, False, False),
         "num_queries": QUERIES,
         "num_layers": LAYERS,
         "embed_dims": C,
@@ -146,6 +148,7 @@ def test_loads_strictly_and_infers_the_config(converted):
         "norm": "frozen",
         "norm_eval": True,
         "style": "pytorch",
+        "normalization": "pytorch",
     }
     assert report.ignored == {"pts_bbox_head.code_weights": report.ignored["pts_bbox_head.code_weights"]}
     assert report.not_mapped == {} and report.equivalent
@@ -274,15 +277,11 @@ def test_mmcv_checkpoint_meta_classes_and_module_prefix():
         convert_checkpoint(sd, class_names=["car"] * 10)
 
 
-def test_dcn_offsets_reported_and_unknown_keys_refused():
-    sd = original_state_dict(dcn=True)
-    new, report = convert_checkpoint(sd)
-    dcn = [k for k in sd if "conv_offset" in k]
-    assert len(dcn) == 8 and sorted(report.not_mapped) == sorted(dcn)
-    assert not report.equivalent and "NOT equivalent" in report.summary()
-    model = build_model(ModelConfig(**report.model_config))
-    model.load_state_dict(new, strict=True)  # the DCN conv2 weights land on the plain convs
-    assert torch.equal(model.backbone.layer4[1].conv2.weight, sd["img_backbone.layer4.1.conv2.weight"])
+def test_dcn_in_basic_blocks_and_unknown_keys_refused():
+    # mmdet has no DCN in BasicBlock (ResNet-18/34) either: such a source has no equivalent here. The
+    # R101-DCN conversion itself is proven by tests/test_original_equivalence.py.
+    with pytest.raises(ConversionError, match="no detr3d equivalent: stage_with_dcn"):
+        convert_checkpoint(original_state_dict(dcn=True))
 
     bad = dict(original_state_dict())
     bad["pts_bbox_head.transformer.decoder.layers.0.attentions.2.foo.weight"] = torch.zeros(1)

@@ -60,10 +60,14 @@ def test_feature_sampling_matches_a_hand_projection():
     image, feat_hw, focal = (64, 128), (8, 16), 100.0
     # a feature that is linear in the feature-map pixel coordinates: bilinear sampling reproduces it exactly
     a, b, c = 0.7, -1.3, 2.0
-    ys, xs = torch.meshgrid(torch.arange(feat_hw[0], dtype=DT), torch.arange(feat_hw[1], dtype=DT), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(feat_hw[0], dtype=DT), torch.arange(feat_hw[1], dtype=DT), indexing="ij"
+    )
     feat = torch.stack((a * xs + b * ys + c, xs * 0 + 5.0))[None, None]  # (1, 1, 2, 8, 16)
     points = torch.tensor([[20.0, -3.0, 1.5], [20.0, 0.0, 0.0], [-20.0, 1.0, 0.0], [5.0, 9.0, 0.0]], dtype=DT)
-    ref3d, sampled, mask = feature_sampling([feat, feat], _normalise(points)[None], PC_RANGE, _pinhole(focal, image), image)
+    ref3d, sampled, mask = feature_sampling(
+        [feat, feat], _normalise(points)[None], PC_RANGE, _pinhole(focal, image), image
+    )
     assert sampled.shape == (1, 2, 4, 1, 1, 2) and mask.shape == (1, 1, 4, 1, 1, 1)
     torch.testing.assert_close(ref3d[0], _normalise(points), rtol=0, atol=0)
     x, y, z = points[0]
@@ -127,7 +131,9 @@ def test_dcn_pack_splits_offsets_and_mask_as_mmcv():
     torch.testing.assert_close(_dcn_pack(x, sd, "c", 1, None), 0.5 * F.conv2d(x, w, None, 1, 1))
     sd["c.conv_offset.bias"] = torch.cat((torch.zeros(18, dtype=DT), torch.full((9,), 30.0, dtype=DT)))
     torch.testing.assert_close(_dcn_pack(x, sd, "c", 1, None), F.conv2d(x, w, None, 1, 1))
-    sd["c.conv_offset.bias"] = torch.cat((torch.ones(9, dtype=DT), torch.zeros(9, dtype=DT), torch.full((9,), 30.0, dtype=DT)))
+    sd["c.conv_offset.bias"] = torch.cat(
+        (torch.ones(9, dtype=DT), torch.zeros(9, dtype=DT), torch.full((9,), 30.0, dtype=DT))
+    )
     # o1 = the first 9 channels = (h, w) of taps 0..3 and h of tap 4: every one of them shifts by +1
     off = torch.zeros(1, 18, 6, 6, dtype=DT)
     off[:, :9] = 1.0
@@ -148,18 +154,51 @@ def test_decode_matches_a_brute_force_sort():
     box[1, 7, 4] = -10.5  # outside in z
     decoded = original_decode(cls, box, max_num=120)
     for b in range(B):
-        scored = sorted(((torch.sigmoid(cls[b, q, c]).item(), q, c) for q in range(Q) for c in range(K)), reverse=True)
+        scored = sorted(
+            ((torch.sigmoid(cls[b, q, c]).item(), q, c) for q in range(Q) for c in range(K)), reverse=True
+        )
         kept = [(s, q, c) for s, q, c in scored[:120] if not (b == 0 and q == 3) and not (b == 1 and q == 7)]
         d = decoded[b]
         assert d.query.tolist() == [q for _, q, _ in kept]
         assert d.labels.tolist() == [c for _, _, c in kept]
-        torch.testing.assert_close(d.scores, torch.tensor([s for s, _, _ in kept], dtype=DT), rtol=1e-15, atol=0)
+        torch.testing.assert_close(
+            d.scores, torch.tensor([s for s, _, _ in kept], dtype=DT), rtol=1e-15, atol=0
+        )
         code = box[b, d.query]
         expected = torch.stack(
-            (code[:, 0], code[:, 1], code[:, 4], code[:, 2].exp(), code[:, 3].exp(), code[:, 5].exp(),
-             torch.atan2(code[:, 6], code[:, 7]), code[:, 8], code[:, 9]), 1
+            (
+                code[:, 0],
+                code[:, 1],
+                code[:, 4],
+                code[:, 2].exp(),
+                code[:, 3].exp(),
+                code[:, 5].exp(),
+                torch.atan2(code[:, 6], code[:, 7]),
+                code[:, 8],
+                code[:, 9],
+            ),
+            1,
         )
         torch.testing.assert_close(d.bboxes, expected, rtol=0, atol=0)
+
+
+def test_random_dcn_offsets_are_realistic():
+    """The random R101-DCN weights move the taps by about a pixel and masks away from 1/2 (else the DCN
+    equivalence below could not tell DCNv2 from a plain or half-weighted convolution)."""
+    config = dataclasses.replace(R101_DCN, embed_dims=64, num_query=10, num_layers=1)
+    state = random_original_state_dict(config, seed=11)
+    gen = torch.Generator().manual_seed(0)
+    imgs = torch.randn(1, 6, 3, 64, 96, generator=gen, dtype=DT) * 60.0
+    lidar2img = torch.from_numpy(camera_rig(image_size=(64, 96)).lidar2img)[None]
+    trace: dict = {}
+    original_forward(state, imgs, lidar2img, (64, 96), config, trace=trace)
+    offsets = torch.tensor(trace["dcn_offset_std"])
+    masks = torch.tensor(trace["dcn_mask_mean"])
+    assert len(offsets) == 26
+    assert 0.4 < offsets.median() < 2.0 and offsets.min() > 0.3, offsets
+    assert ((masks - 0.5).abs() > 0.02).float().mean() > 0.5 and masks.min() > 0.1 and masks.max() < 0.9, (
+        masks
+    )
 
 
 # ------------------------------------------------------------------------------- oracle: key naming
@@ -192,7 +231,11 @@ def test_random_state_dict_has_the_published_key_scheme():
     }
     for key, shape in shapes.items():
         assert tuple(sd[key].shape) == shape, key
-    assert not [k for k in sd if "conv_offset" in k and not k.startswith(("img_backbone.layer3", "img_backbone.layer4"))]
+    assert not [
+        k
+        for k in sd
+        if "conv_offset" in k and not k.startswith(("img_backbone.layer3", "img_backbone.layer4"))
+    ]
     assert not [k for k in sd if k.endswith("conv2.bias")]  # DCN bias=False, plain convs bias=False
     assert sum("conv_offset" in k for k in sd) == 2 * (23 + 3)
     # 5 BN tensors x (1 stem + 3 per block + 4 shortcuts) + 3 convs per block + 4 shortcut convs + 1 stem conv
@@ -218,18 +261,18 @@ CASES = {
 PERM = [CLASSES.index(name) for name in ORIGINAL_CLASSES]  # original label i = project label PERM[i]
 
 
-def _inputs(seed: int = 3) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
-    """Two samples of the real rig (the second turned by 30 deg about z), caffe-normalised random BGR images."""
+def _inputs(batch: int, seed: int = 3) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
+    """``batch`` (1 or 2) samples of the real rig (the second turned by 30 deg about z), caffe-normalised
+    random BGR images."""
     rig = camera_rig(image_size=IMAGE_SIZE)
     H, W = rig.padded_size
     l2i = torch.from_numpy(rig.lidar2img).to(DT)
     t = math.radians(30.0)
     turn = torch.eye(4, dtype=DT)
     turn[:2, :2] = torch.tensor([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]], dtype=DT)
-    lidar2img = torch.stack((l2i, l2i @ turn))
+    lidar2img = torch.stack((l2i, l2i @ turn))[:batch]
     gen = torch.Generator().manual_seed(seed)
-    pixels = torch.rand(2, 6, 3, H, W, generator=gen, dtype=DT) * 255.0
-    pixels[..., IMAGE_SIZE[0] :, :] = 0.0  # the padding rows (padded after normalisation upstream: 0)
+    pixels = torch.rand(batch, 6, 3, H, W, generator=gen, dtype=DT) * 255.0
     mean = torch.tensor((103.530, 116.280, 123.675), dtype=DT).view(1, 1, 3, 1, 1)
     imgs = pixels - mean
     imgs[..., IMAGE_SIZE[0] :, :] = 0.0
@@ -253,24 +296,41 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
-@pytest.fixture(scope="module", params=[
-    "r50",
-    # Last checked: converter reports the conv_offset keys as "not mapped" and build_model has plain convs.
-    pytest.param("r101_dcn", marks=pytest.mark.xfail(
-        strict=False, reason="DCNv2 offsets are not mapped by detr3d.convert yet (plain convs replace DCN)")),
-])
+@pytest.fixture(
+    scope="module",
+    params=[
+        "r50",
+        # DCN present but neutral (zero offsets, masks sigmoid(40) = 1.0 exactly in float64): the original then equals
+        # plain convolutions, so this checks everything else of the caffe-style R101 model (passes today).
+        "r101_dcn_neutral",
+        # Checked when this test was written: the converter reports the 52 conv_offset keys as "not mapped" and
+        # build_model has plain 3x3 convs, so the converted model is not equivalent (max rel. diff ~0.2-1).
+        pytest.param(
+            "r101_dcn",
+            marks=pytest.mark.xfail(
+                strict=False,
+                reason="detr3d.convert does not map DCNv2 conv_offset yet: plain convs replace DCN",
+            ),
+        ),
+    ],
+)
 def both(request, tmp_path_factory):
     """(name, original per-layer outputs, project per-layer outputs, project predictions, inputs)."""
     name = request.param
-    config = CASES[name]
+    config = CASES[name.removesuffix("_neutral")]
     state = random_original_state_dict(config, seed=11)
+    if name.endswith("_neutral"):
+        for key in [k for k in state if ".conv_offset." in k]:
+            state[key] = torch.zeros_like(state[key])
+            if key.endswith(".bias"):
+                state[key][18:] = 40.0
     folder = tmp_path_factory.mktemp(name)
     src, out = folder / "original.pth", folder / "converted.pth"
     torch.save({"meta": {"CLASSES": list(ORIGINAL_CLASSES)}, "state_dict": state}, src)
     assert main(["convert-checkpoint", str(src), str(out)]) == 0
     model = detr3d.load_model(out).double()
     assert not model.training
-    imgs, lidar2img, img_shape = _inputs()
+    imgs, lidar2img, img_shape = _inputs(2 if name == "r50" else 1)  # batching once; R101 runs are slower
     original = original_forward(state, imgs, lidar2img, img_shape, config)
     with torch.no_grad():
         ours = model(imgs, lidar2img, img_shape)
@@ -280,15 +340,17 @@ def both(request, tmp_path_factory):
 
 def test_every_decoder_layer_matches_the_original(both):
     name, original, ours, _ = both
-    assert len(ours) == len(original) == CASES[name].num_layers
+    assert len(ours) == len(original) == CASES[name.removesuffix("_neutral")].num_layers
     report = []
     for layer, ((cls, box), out) in enumerate(zip(original, ours, strict=True)):
         cls_ours = out["cls_logits"][..., PERM]
         box_ours = _to_original_code(out["box_code"])
         assert cls_ours.shape == cls.shape and box_ours.shape == box.shape
         report.append((layer, _rel(cls_ours, cls), _rel(box_ours, box)))
-    print(f"\n{name}: per layer (max rel. diff cls logits, box code): "
-          + ", ".join(f"{i}: {c:.1e} / {b:.1e}" for i, c, b in report))
+    print(
+        f"\n{name}: per layer (max rel. diff cls logits, box code): "
+        + ", ".join(f"{i}: {c:.1e} / {b:.1e}" for i, c, b in report)
+    )
     for layer, rel_cls, rel_box in report:
         assert rel_cls < 1e-6 and rel_box < 1e-6, f"layer {layer}: cls {rel_cls:.2e}, box {rel_box:.2e}"
 
@@ -306,8 +368,12 @@ def test_decoded_detections_match_the_original(both):
         assert dist.min(1).values.max() < 1e-9
         mine_query = dist.argmin(1)
         mine_label = torch.tensor([ORIGINAL_CLASSES.index(CLASSES[i]) for i in mine["labels"].tolist()])
-        theirs_pairs = {(int(q), int(lab)): i for i, (q, lab) in enumerate(zip(theirs.query, theirs.labels, strict=True))}
-        mine_pairs = {(int(q), int(lab)): i for i, (q, lab) in enumerate(zip(mine_query, mine_label, strict=True))}
+        theirs_pairs = {
+            (int(q), int(lab)): i for i, (q, lab) in enumerate(zip(theirs.query, theirs.labels, strict=True))
+        }
+        mine_pairs = {
+            (int(q), int(lab)): i for i, (q, lab) in enumerate(zip(mine_query, mine_label, strict=True))
+        }
         assert set(theirs_pairs) == set(mine_pairs)
         order = torch.tensor([mine_pairs[key] for key in theirs_pairs])
         torch.testing.assert_close(mine["scores"][order], theirs.scores, rtol=1e-6, atol=1e-9)
@@ -317,6 +383,8 @@ def test_decoded_detections_match_the_original(both):
         d_rot = _wrap(-mine_boxes[:, 6] - math.pi / 2 - theirs_boxes[:, 6]).abs().max()
         keep = [0, 1, 2, 3, 4, 5, 7, 8]
         scale = theirs_boxes[:, keep].abs().max()
-        worst = max(worst, float((mine_boxes[:, keep] - theirs_boxes[:, keep]).abs().max() / scale), float(d_rot))
+        worst = max(
+            worst, float((mine_boxes[:, keep] - theirs_boxes[:, keep]).abs().max() / scale), float(d_rot)
+        )
     print(f"\n{name}: decoded top-300 identical (query, label) sets; max box difference {worst:.1e}")
     assert worst < 1e-6

@@ -17,11 +17,11 @@ from detr3d.config import ModelConfig
 from detr3d.datasets.rig import CAM_NAMES
 from detr3d.datasets.sample import NORMALIZATIONS
 from detr3d.models.backbone import ResNet
-from detr3d.models.vovnet import VoVNet
 from detr3d.models.dense_head import CentreHeatmapHead
 from detr3d.models.head import Detr3DHead, Sampler
 from detr3d.models.neck import FPN
 from detr3d.models.proposals import dense_proposals
+from detr3d.models.vovnet import VoVNet
 
 __all__ = ["Detr3D", "build_model", "spread_reference_points"]
 
@@ -148,15 +148,15 @@ def _backbone(config: ModelConfig) -> ResNet | VoVNet:
     if config.backbone == "vovnet":
         norm = "batch" if config.norm == "batch" else "frozen"
         return VoVNet("V-99-eSE", frozen_stages=config.frozen_stages, norm=norm, norm_eval=config.norm_eval)
-    backbone = ResNet(
+    return ResNet(
         config.depth,
         out_indices=(0, 1, 2, 3),
         frozen_stages=config.frozen_stages,
         norm=config.norm,
+        norm_eval=config.norm_eval,
         style=config.style,
+        stage_with_dcn=config.stage_with_dcn,
     )
-    backbone.norm_eval = config.norm_eval
-    return backbone
 
 
 def build_model(config: ModelConfig, sampler: Sampler | None = None) -> Detr3D:

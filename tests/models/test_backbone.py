@@ -1,4 +1,4 @@
-"""ResNet backbone: shapes, torchvision-compatible names, FrozenBatchNorm2d, freezing, stride styles."""
+"""ResNet backbone: shapes, torchvision-compatible names, FrozenBatchNorm2d, freezing, stride styles, DCN."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from torch import nn
 
 from detr3d.datasets.sample import NORMALIZATIONS, resolve_normalization
 from detr3d.models.backbone import FrozenBatchNorm2d, ResNet
+from detr3d.models.dcn import ModulatedDeformConv2dPack
 
 # torchvision.models.resnet as documented: (block, blocks per stage) and published parameter counts (with fc).
 TV_ARCH = {
@@ -246,6 +247,9 @@ def test_normalization_conventions():
         ({"depth": 18, "out_indices": (0, 4)}, "out_indices"),
         ({"depth": 18, "out_indices": ()}, "out_indices"),
         ({"depth": 18, "frozen_stages": 5}, "frozen_stages"),
+        ({"depth": 18, "stage_with_dcn": (False, False, True, True)}, "stage_with_dcn"),
+        ({"depth": 50, "stage_with_dcn": (False, True, True)}, "stage_with_dcn"),
+        ({"depth": 50, "stage_with_dcn": (0, 0, 1, 1)}, "stage_with_dcn"),
     ],
 )
 def test_bad_arguments(kwargs, argument):
@@ -253,3 +257,138 @@ def test_bad_arguments(kwargs, argument):
         meta_resnet(**kwargs)
     with pytest.raises(ValueError, match="normalization"):
         resolve_normalization("bgr")
+
+
+# ----------------------------------------------------------------------------------------------------- DCN
+DETR3D_DCN = (False, False, True, True)  # the published R101 (mmdet dcn=DCNv2, fallback_on_stride=False)
+
+
+def dcn_extra_shapes(depth: int, stages: tuple[bool, ...]) -> dict[str, tuple[int, ...]]:
+    """mmcv ModulatedDeformConv2dPack(P, P, 3) next to each DCN conv2: conv_offset (27, P, 3, 3) and (27,)."""
+    shapes = {}
+    for s, n in enumerate(TV_ARCH[depth][1]):
+        if stages[s]:
+            planes = 64 * 2**s
+            for b in range(n):
+                shapes[f"layer{s + 1}.{b}.conv2.conv_offset.weight"] = (27, planes, 3, 3)
+                shapes[f"layer{s + 1}.{b}.conv2.conv_offset.bias"] = (27,)
+    return shapes
+
+
+@pytest.mark.parametrize("depth", [50, 101])
+def test_dcn_state_dict_adds_exactly_the_conv_offset_keys(depth):
+    sd = meta_resnet(depth, norm="batch", style="caffe", stage_with_dcn=DETR3D_DCN).state_dict()
+    extra = dcn_extra_shapes(depth, DETR3D_DCN)
+    assert len(extra) == 2 * (TV_ARCH[depth][1][2] + TV_ARCH[depth][1][3])
+    expected = {k: v for k, v in torchvision_shapes(depth).items() if not k.startswith("fc.")} | extra
+    assert {k: tuple(v.shape) for k, v in sd.items()} == expected
+    if depth == 101:  # 23 + 3 DCN convs, 256 and 512 planes
+        assert len(extra) == 2 * 26
+        assert sd["layer3.22.conv2.conv_offset.weight"].shape == (27, 256, 3, 3)
+        assert sd["layer4.2.conv2.conv_offset.weight"].shape == (27, 512, 3, 3)
+        assert "layer3.0.conv2.bias" not in sd and "layer2.0.conv2.conv_offset.weight" not in sd
+    n_params = sum(
+        p.numel() for p in meta_resnet(depth, norm="batch", stage_with_dcn=DETR3D_DCN).parameters()
+    )
+    fc = 1000 * CHANNELS[depth][-1] + 1000
+    assert n_params == TV_PARAMS[depth] - fc + sum(torch.Size(v).numel() for v in extra.values())
+
+
+def test_dcn_checkpoint_keys_load_strict():
+    shapes = {k: v for k, v in torchvision_shapes(101).items() if not k.startswith("fc.")}
+    sd = {k: torch.empty(s, device="meta") for k, s in (shapes | dcn_extra_shapes(101, DETR3D_DCN)).items()}
+    meta_resnet(101, style="caffe", stage_with_dcn=DETR3D_DCN).load_state_dict(sd, strict=True, assign=True)
+    with pytest.raises(RuntimeError, match="conv_offset"):  # a plain ResNet checkpoint lacks the offsets
+        meta_resnet(101, style="caffe", stage_with_dcn=DETR3D_DCN).load_state_dict(
+            {k: v for k, v in sd.items() if "conv_offset" not in k}, strict=True, assign=True
+        )
+
+
+@pytest.mark.parametrize("style", ["pytorch", "caffe"])
+def test_dcn_blocks_and_stride_placement(style):
+    model = meta_resnet(50, style=style, stage_with_dcn=DETR3D_DCN)
+    for i, dcn in enumerate(DETR3D_DCN, start=1):
+        for j, block in enumerate(getattr(model, f"layer{i}")):
+            assert isinstance(block.conv2, ModulatedDeformConv2dPack) == dcn
+            assert isinstance(block.conv2, nn.Conv2d) != dcn
+            stride = (2, 2) if (style == "pytorch" and j == 0 and i > 1) else (1, 1)
+            assert block.conv2.stride == stride, (i, j)  # fallback_on_stride=False: the strided block too
+            if dcn:
+                c2 = block.conv2
+                assert c2.conv_offset.stride == stride and c2.padding == (1, 1) and c2.dilation == (1, 1)
+                assert c2.deform_groups == 1 and c2.bias is None
+    feats = model(torch.empty(1, 3, 64, 96, device="meta"))
+    assert [tuple(f.shape) for f in feats] == [
+        (1, c, 64 // s, 96 // s) for c, s in zip(CHANNELS[50], (4, 8, 16, 32), strict=True)
+    ]
+
+
+def test_dcn_init_kaiming_weight_and_zero_offsets():
+    torch.manual_seed(0)
+    model = ResNet(50, stage_with_dcn=DETR3D_DCN)
+    w = model.layer3[0].conv2.weight  # (256, 256, 3, 3): kaiming fan_out as the plain conv2
+    expected = (2.0 / (256 * 9)) ** 0.5
+    assert abs(w.std().item() - expected) < 0.05 * expected
+    for m in model.modules():
+        if isinstance(m, ModulatedDeformConv2dPack):
+            assert (m.conv_offset.weight == 0).all() and (m.conv_offset.bias == 0).all()
+    # switching DCN on changes nothing else: a plain model's init is as before (same RNG stream)
+    torch.manual_seed(0)
+    a = ResNet(50).state_dict()
+    torch.manual_seed(0)
+    b = ResNet(50, stage_with_dcn=(False,) * 4).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_dcn_resnet_with_zero_offsets_is_plain_resnet_with_half_conv2():
+    """Zero conv_offset: offsets 0 and mask sigmoid(0) = 0.5, so each DCN conv2 is 0.5 x the plain conv2;
+    with large mask logits (mask 1) it is the plain conv2."""
+    torch.manual_seed(1)
+    dcn = ResNet(50, norm="batch", stage_with_dcn=DETR3D_DCN).double().eval()
+    plain = ResNet(50, norm="batch").double().eval()
+    with torch.no_grad():  # non-trivial statistics so the halving cannot be absorbed
+        for m in dcn.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.running_mean.normal_(0, 0.1)
+                m.running_var.uniform_(0.5, 2)
+                m.bias.normal_(0, 0.1)
+    sd = dcn.state_dict()
+    x = torch.randn(1, 3, 64, 64, dtype=torch.float64)
+    with torch.no_grad():
+        out_dcn = dcn(x)
+        halved = {
+            k: (0.5 * v if k.startswith(("layer3.", "layer4.")) and k.endswith("conv2.weight") else v)
+            for k, v in sd.items()
+            if "conv_offset" not in k
+        }
+        plain.load_state_dict(halved, strict=True)
+        out_half = plain(x)
+        plain.load_state_dict({k: v for k, v in sd.items() if "conv_offset" not in k}, strict=True)
+        out_plain = plain(x)
+        for m in dcn.modules():
+            if isinstance(m, ModulatedDeformConv2dPack):
+                m.conv_offset.bias[18:] = 60.0
+        out_mask1 = dcn(x)
+    for a, b in zip(out_dcn, out_half, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    assert not torch.allclose(out_dcn[3], out_plain[3])
+    for a, b in zip(out_mask1, out_plain, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("frozen_stages", [2, 3, 4])
+def test_dcn_frozen_stages(frozen_stages):
+    model = meta_resnet(50, frozen_stages=frozen_stages, stage_with_dcn=DETR3D_DCN)
+    for name, p in model.named_parameters():
+        stage = int(name[5]) if name.startswith("layer") else 0
+        assert p.requires_grad == (stage > frozen_stages), name
+    assert any("conv_offset" in n for n, _ in model.named_parameters())
+
+
+def test_dcn_parameters_get_gradients():
+    torch.manual_seed(2)
+    model = ResNet(50, frozen_stages=1, out_indices=(3,), stage_with_dcn=DETR3D_DCN)
+    model(torch.randn(1, 3, 64, 64))[0].square().sum().backward()
+    for name, p in model.named_parameters():
+        if ".conv2." in name and name.startswith(("layer3.", "layer4.")):
+            assert p.grad is not None and p.grad.abs().sum() > 0, name

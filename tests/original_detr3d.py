@@ -24,7 +24,7 @@ Sources read (the operation order below follows them line by line):
   parts used here (stride placement by style, DCN on ``conv2`` unless ``fallback_on_stride``, stem, names)
   are unchanged through 2.x.
 
-Published checkpoint key scheme (``torch.load(...)["state_dict"]``; R101-DCN: 2 + 3 + 4 + 23 + 3 Bottlenecks;
+Published checkpoint key scheme (``torch.load(...)["state_dict"]``; R101-DCN: 3 + 4 + 23 + 3 Bottlenecks, 946 tensors;
 every BN (mmdet ``BN2d``, ``requires_grad=False`` but still ``nn.BatchNorm2d``) stores ``weight``, ``bias``,
 ``running_mean``, ``running_var``, ``num_batches_tracked``)::
 
@@ -810,8 +810,9 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
 
     Scales: convs kaiming-normal; BN gamma in [0.5, 1.5] ([0.1, 0.5] on the residual branch's bn3 and the
     projection shortcut, as trained ResNets), beta N(0, 0.2), running_mean N(0, 0.3), running_var in
-    [0.5, 2]; DCN ``conv_offset`` weights N(0, (0.1 / sqrt(fan_in))^2)-ish and biases N(0, 0.5) on the 18
-    offset channels and N(0, 1) on the 9 mask logits (offsets of order 0.5-1 px, masks away from 0.5);
+    [0.5, 2]; DCN ``conv_offset`` weights N(0, (0.02 / sqrt(fan_in))^2) and biases N(0, 0.4^2) on the 18
+    offset channels, N(0, 1) on the 9 mask logits (on caffe-normalised images: offsets of std ~0.5-1.5 px per
+    layer, masks away from 1/2);
     linears xavier-uniform with N(0, 0.1) biases (attention_weights included: not the zero init);
     LayerNorms 1 + N(0, 0.1) / N(0, 0.1); query embedding N(0, 1); last class bias near the 0.01 prior.
     """
@@ -830,8 +831,8 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
             sd[p + ".conv2.weight"] = init.conv(planes, planes, 3)
             if config.stage_with_dcn[s]:
                 fan_in = planes * 9
-                offset_w = init.normal(27, planes, 3, 3, std=0.1 / math.sqrt(fan_in))
-                offset_b = torch.cat((init.normal(18, std=0.5), init.normal(9, std=1.0)))
+                offset_w = init.normal(27, planes, 3, 3, std=0.02 / math.sqrt(fan_in))
+                offset_b = torch.cat((init.normal(18, std=0.4), init.normal(9, std=1.0)))
                 sd[p + ".conv2.conv_offset.weight"] = offset_w
                 sd[p + ".conv2.conv_offset.bias"] = offset_b
             _put_bn(sd, p + ".bn2", planes, init)

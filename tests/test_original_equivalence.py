@@ -32,7 +32,7 @@ from original_detr3d import (  # tests/ is on sys.path
 )
 
 import detr3d
-from detr3d.boxes import decode_code
+from detr3d.boxes import decode_code, decode_predictions
 from detr3d.classes import CLASSES
 from detr3d.cli import main
 from detr3d.datasets.rig import camera_rig
@@ -188,14 +188,15 @@ def test_random_dcn_offsets_are_realistic():
     config = dataclasses.replace(R101_DCN, embed_dims=64, num_query=10, num_layers=1)
     state = random_original_state_dict(config, seed=11)
     gen = torch.Generator().manual_seed(0)
-    imgs = torch.randn(1, 6, 3, 64, 96, generator=gen, dtype=DT) * 60.0
+    mean = torch.tensor((103.530, 116.280, 123.675), dtype=DT).view(1, 1, 3, 1, 1)
+    imgs = torch.rand(1, 6, 3, 64, 96, generator=gen, dtype=DT) * 255.0 - mean  # caffe-normalised
     lidar2img = torch.from_numpy(camera_rig(image_size=(64, 96)).lidar2img)[None]
     trace: dict = {}
     original_forward(state, imgs, lidar2img, (64, 96), config, trace=trace)
     offsets = torch.tensor(trace["dcn_offset_std"])
     masks = torch.tensor(trace["dcn_mask_mean"])
     assert len(offsets) == 26
-    assert 0.4 < offsets.median() < 2.0 and offsets.min() > 0.3, offsets
+    assert 0.4 < offsets.median() < 1.5 and offsets.min() > 0.2 and offsets.max() < 3.0, offsets
     assert ((masks - 0.5).abs() > 0.02).float().mean() > 0.5 and masks.min() > 0.1 and masks.max() < 0.9, (
         masks
     )
@@ -288,8 +289,10 @@ def _to_original_code(code: torch.Tensor) -> torch.Tensor:
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
-    """max |a - b| / max |b|."""
-    return float((a - b).abs().max() / b.abs().max())
+    """max over the last dimension's entries (classes, code rows) of max |a - b| / max |b|: each row on its
+    own scale (centres are tens of metres, sin / cos and log sizes of order 1)."""
+    dims = tuple(range(a.dim() - 1))
+    return float(((a - b).abs().amax(dims) / b.abs().amax(dims)).max())
 
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
@@ -300,30 +303,17 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
     scope="module",
     params=[
         "r50",
-        # DCN present but neutral (zero offsets, masks sigmoid(40) = 1.0 exactly in float64): the original then equals
-        # plain convolutions, so this checks everything else of the caffe-style R101 model (passes today).
-        "r101_dcn_neutral",
-        # Checked when this test was written: the converter reports the 52 conv_offset keys as "not mapped" and
-        # build_model has plain 3x3 convs, so the converted model is not equivalent (max rel. diff ~0.2-1).
-        pytest.param(
-            "r101_dcn",
-            marks=pytest.mark.xfail(
-                strict=False,
-                reason="detr3d.convert does not map DCNv2 conv_offset yet: plain convs replace DCN",
-            ),
-        ),
+        # The published configuration: random DCNv2 offsets (~0.3-1.2 px) and masks (see the test above).
+        # (To tell a DCN mismatch from the rest, zero every conv_offset tensor and set the 9 mask-logit biases
+        # to 40: sigmoid(40) == 1.0 in float64, so the original then equals plain 3x3 convolutions.)
+        "r101_dcn",
     ],
 )
 def both(request, tmp_path_factory):
-    """(name, original per-layer outputs, project per-layer outputs, project predictions, inputs)."""
+    """(name, original per-layer outputs, this project's per-layer outputs, its decoded predictions)."""
     name = request.param
-    config = CASES[name.removesuffix("_neutral")]
+    config = CASES[name]
     state = random_original_state_dict(config, seed=11)
-    if name.endswith("_neutral"):
-        for key in [k for k in state if ".conv_offset." in k]:
-            state[key] = torch.zeros_like(state[key])
-            if key.endswith(".bias"):
-                state[key][18:] = 40.0
     folder = tmp_path_factory.mktemp(name)
     src, out = folder / "original.pth", folder / "converted.pth"
     torch.save({"meta": {"CLASSES": list(ORIGINAL_CLASSES)}, "state_dict": state}, src)
@@ -334,13 +324,15 @@ def both(request, tmp_path_factory):
     original = original_forward(state, imgs, lidar2img, img_shape, config)
     with torch.no_grad():
         ours = model(imgs, lidar2img, img_shape)
-        predictions = model.predict(imgs, lidar2img, img_shape, max_num=300)
+    # what model.predict returns, without running the network a second time
+    last = ours[-1]
+    predictions = decode_predictions(last["cls_logits"], last["box_code"], max_num=300)
     return name, original, ours, predictions
 
 
 def test_every_decoder_layer_matches_the_original(both):
     name, original, ours, _ = both
-    assert len(ours) == len(original) == CASES[name.removesuffix("_neutral")].num_layers
+    assert len(ours) == len(original) == CASES[name].num_layers
     report = []
     for layer, ((cls, box), out) in enumerate(zip(original, ours, strict=True)):
         cls_ours = out["cls_logits"][..., PERM]
@@ -382,9 +374,6 @@ def test_decoded_detections_match_the_original(both):
         # rot_original = -yaw - pi/2 (v0.17), sizes (w, l, h) in the same order
         d_rot = _wrap(-mine_boxes[:, 6] - math.pi / 2 - theirs_boxes[:, 6]).abs().max()
         keep = [0, 1, 2, 3, 4, 5, 7, 8]
-        scale = theirs_boxes[:, keep].abs().max()
-        worst = max(
-            worst, float((mine_boxes[:, keep] - theirs_boxes[:, keep]).abs().max() / scale), float(d_rot)
-        )
+        worst = max(worst, _rel(mine_boxes[:, keep], theirs_boxes[:, keep]), float(d_rot))
     print(f"\n{name}: decoded top-300 identical (query, label) sets; max box difference {worst:.1e}")
     assert worst < 1e-6

@@ -6,6 +6,11 @@ allocations and five full-size additions per training step. Wrapping the levels 
 each call scatter its taps into one buffer per level, allocated once, and hands that buffer to autograd when
 the last call's backward has run. Gradients are the same; only where they are summed changes.
 
+The scatter runs in its own graph node (`_Scatter`, one per call) between the call and the levels: the call's
+backward passes its output gradient to it through the graph, so the scatter runs exactly in the backward passes
+that reach the features (not in `torch.autograd.grad(loss, [points])`, `backward(inputs=[weights])`, ...), and
+every pass fills and hands over a buffer of its own.
+
     shared = SharedFeatures(feats)
     for layer in layers:
         out, mask = feature_sampling(shared, points, lidar2img, image_size, weights=w)
@@ -35,7 +40,8 @@ class SharedFeatures:
             raise ValueError("feats: expected at least one feature level, got an empty sequence")
         # The op reads dense levels; the shared gradient buffers take exactly their strides.
         self.feats = tuple(f.detach() if _is_dense(f) else f.detach().contiguous() for f in self.inputs)
-        self._grads: list[torch.Tensor] | None = None
+        # Per backward pass (graph task) while it scatters: its buffer, one per level. None between passes.
+        self._grads: dict[int, list[torch.Tensor]] | None = None
         self._token: torch.Tensor | None = None
         if torch.is_grad_enabled() and any(f.requires_grad for f in self.inputs):
             self._token = _Gather.apply(self, *self.inputs)
@@ -49,14 +55,33 @@ class SharedFeatures:
         op_args = args.op_args(feats=self.feats)
         if self._token is None:  # no feature gradients wanted: the plain op (points/weights keep theirs)
             return torch.ops.detr3d_ops.feature_sampling(*op_args)
-        return _SharedSample.apply(
-            self, self._token, op_args.reference_points, op_args.lidar2img, op_args.weights, op_args.scalars()
-        )
+        points, lidar2img, weights = op_args.reference_points, op_args.lidar2img, op_args.weights
+        # Detached: the scatter node must lead to the levels only, so that only passes reaching them run it.
+        detached = (t.detach() if t is not None else None for t in (points, lidar2img, weights))
+        link = _Scatter.apply(self, self._token, op_args.scalars(), *detached)
+        return _SharedSample.apply(self, link, points, lidar2img, weights, op_args.scalars())
 
     def _accumulate(self, grad_out: torch.Tensor, args: OpArgs) -> None:
         if self._grads is None:
-            self._grads = [torch.zeros_like(f) for f in self.feats]
-        torch.ops.detr3d_ops.feature_sampling_accumulate_grad(self._grads, grad_out, *args)
+            self._grads = {}
+        task = _graph_task()
+        if task not in self._grads:  # the first call of this pass: its buffers
+            self._grads[task] = [torch.zeros_like(f) for f in self.feats]
+        grads = self._grads[task]
+        torch.ops.detr3d_ops.feature_sampling_accumulate_grad(grads, grad_out, *args)
+
+    def _take_grads(self) -> list[torch.Tensor] | None:
+        """This pass's buffers (None if none of its calls reached the levels), released."""
+        grads = self._grads.pop(_graph_task(), None) if self._grads else None
+        if not self._grads:
+            self._grads = None
+        return grads
+
+
+def _graph_task() -> int:
+    """The running backward pass: a pass that stopped half-way (an exception) leaves its partial buffer behind
+    under its own key instead of adding it to the next pass's gradients; concurrent passes stay apart."""
+    return torch._C._current_graph_task_id()
 
 
 def _is_dense(t: torch.Tensor) -> bool:
@@ -72,7 +97,8 @@ def _is_dense(t: torch.Tensor) -> bool:
 
 
 class _Gather(torch.autograd.Function):
-    """Ties the levels to a scalar token every call consumes; its backward runs after all of theirs."""
+    """Ties the levels to a scalar token every call's `_Scatter` consumes; its backward runs after all of
+    theirs in a pass and hands that pass's buffers to the levels."""
 
     @staticmethod
     def forward(ctx, shared: SharedFeatures, *feats: torch.Tensor) -> torch.Tensor:
@@ -81,13 +107,37 @@ class _Gather(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, _grad_token: torch.Tensor):
-        grads, ctx.shared._grads = ctx.shared._grads, None
+        grads = ctx.shared._take_grads()
         return (None, *(grads if grads is not None else [None] * len(ctx.shared.inputs)))
 
 
-class _SharedSample(torch.autograd.Function):
+class _Scatter(torch.autograd.Function):
+    """One call's feature-gradient node: token -> link (a zero-stride (B, Q, C) stand-in for the levels) ->
+    the call. The call's backward gives it the output gradient through the graph; it scatters the taps into
+    the pass's buffers. It leads to nothing but the token, so it runs only in passes that reach the levels."""
+
     @staticmethod
-    def forward(ctx, shared, token, points, lidar2img, weights, scalars: OpArgs):
+    def forward(ctx, shared, token, scalars: OpArgs, points, lidar2img, weights):
+        ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
+        ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()))
+        B, Q, _, _ = points.shape
+        return token.new_zeros(()).expand(B, Q, shared.feats[0].shape[2])
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        points, lidar2img, *rest = ctx.saved_tensors
+        weights = rest[0] if ctx.has_weights else None
+        args = ctx.scalars.with_tensors(ctx.shared.feats, points, lidar2img, weights)
+        ctx.shared._accumulate(grad_out.contiguous(), args)
+        return None, grad_out.new_zeros(()), None, None, None, None
+
+
+class _SharedSample(torch.autograd.Function):
+    """The sampling call: the op's forward, its backward for points, matrices and weights; the output gradient
+    goes on to the call's `_Scatter` (the `link` input) for the features."""
+
+    @staticmethod
+    def forward(ctx, shared, link, points, lidar2img, weights, scalars: OpArgs):
         args = scalars.with_tensors(shared.feats, points, lidar2img, weights)
         out, mask = torch.ops.detr3d_ops.feature_sampling(*args)
         ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
@@ -107,7 +157,4 @@ class _SharedSample(torch.autograd.Function):
         if any(want):
             _, gp, gm, gw = torch.ops.detr3d_ops.feature_sampling_backward(grad_out, *args, want)
             grads = [gp if want[1] else None, gm if want[2] else None, gw if want[3] else None]
-        if needs[1]:
-            ctx.shared._accumulate(grad_out, args)
-        token_grad = grad_out.new_zeros(()) if needs[1] else None
-        return None, token_grad, *grads, None
+        return None, grad_out if needs[1] else None, *grads, None

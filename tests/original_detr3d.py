@@ -23,6 +23,12 @@ Sources read (the operation order below follows them line by line):
   ``add_extra_convs='on_output'``). The stored open-mmlab/mmdetection ``resnet.py`` is an early 2.x one; the
   parts used here (stride placement by style, DCN on ``conv2`` unless ``fallback_on_stride``, stem, names)
   are unchanged through 2.x.
+- WangYueFt/detr3d ``projects/mmdet3d_plugin/models/backbones/vovnet.py`` (commit 34a4767: ``_STAGE_SPECS``
+  ``"V-99-eSE"``, ``conv3x3`` / ``conv1x1`` name lists, ``Hsigmoid``, ``eSEModule``, ``_OSA_module``,
+  ``_OSA_stage``, ``VoVNet``) and ``projects/configs/detr3d/detr3d_vovnet_gridmask_det_final_trainval_cbgs.py``
+  (the published ``detr3d_vovnet_trainval.pth``: ``out_features`` stage2..stage5, FPN ``in_channels``
+  [256, 512, 768, 1024], ``start_level=0``, ``num_outs=4``, i.e. no extra conv; BGR images, mean (103.530,
+  116.280, 123.675), std (57.375, 57.120, 58.395)). mmdet's FPN: extra levels = num_outs - (4 - start_level).
 
 Published checkpoint key scheme (``torch.load(...)["state_dict"]``; R101-DCN: 3 + 4 + 23 + 3 Bottlenecks, 946 tensors;
 every BN (mmdet ``BN2d``, ``requires_grad=False`` but still ``nn.BatchNorm2d``) stores ``weight``, ``bias``,
@@ -65,6 +71,19 @@ every BN (mmdet ``BN2d``, ``requires_grad=False`` but still ``nn.BatchNorm2d``) 
     pts_bbox_head.reg_branches.{n}.4.{weight,bias}              (10, C)            v0.17 box code
 
 (C = 256, Q = 900, n = 0..5, N = 6 cameras, P = 1 point, L = 4 levels in the published R101-DCN model.)
+
+VoVNet-99 (``VOVNET99``; 626 ``img_backbone`` tensors) instead of the ResNet keys; every ``<unit>`` is a
+``conv3x3`` / ``conv1x1`` list of the original, ``<unit>/conv.weight`` (bias=False), ``<unit>/norm.<bn>``, ReLU::
+
+    img_backbone.stem.stem_{1,2,3}/conv.weight                  (64, 3|64, 3, 3), (128, 64, 3, 3)  strides 2, 1, 2
+    img_backbone.stage{s}.OSA{s}_{b}.layers.{i}.OSA{s}_{b}_{i}/conv.weight   (S, Cin|S, 3, 3)  i = 0..4, pad 1
+    img_backbone.stage{s}.OSA{s}_{b}.concat.OSA{s}_{b}_concat/conv.weight    (O, Cin + 5S, 1, 1)
+    img_backbone.stage{s}.OSA{s}_{b}.ese.fc.{weight,bias}       (O, O, 1, 1), (O,)  eSE (with bias, no reduction)
+    img_neck.lateral_convs.{0,1,2,3}.conv.{weight,bias}         (C, 256|512|768|1024, 1, 1)
+    img_neck.fpn_convs.{0,1,2,3}.conv.{weight,bias}             (C, C, 3, 3)       no stride-2 extra level
+
+(s = 2..5 with b = 1..(1, 3, 9, 3), S = 128, 160, 192, 224, O = 256, 512, 768, 1024; stage 3-5 start with
+a parameter-less ``Pooling`` (MaxPool 3/2, ceil_mode); blocks b >= 2 add their input back.)
 No other module of ``Detr3D`` (GridMask, SinePositionalEncoding, losses, assigner) holds a tensor. mmcv
 checkpoints wrap it as ``{"meta": {..., "CLASSES": class_names}, "state_dict": ..., "optimizer": ...}``.
 
@@ -92,6 +111,7 @@ __all__ = [
     "POST_CENTER_RANGE",
     "R50",
     "R101_DCN",
+    "VOVNET99",
     "Decoded",
     "OriginalConfig",
     "config_from_state_dict",
@@ -123,8 +143,24 @@ PC_RANGE: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 POST_CENTER_RANGE: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
 #: ``img_norm_cfg`` of the R101 config (BGR, caffe: mean subtraction only).
 IMG_NORM_CAFFE = {"mean": (103.530, 116.280, 123.675), "std": (1.0, 1.0, 1.0), "to_rgb": False}
+#: ``img_norm_cfg`` of the VoVNet config (BGR, to_rgb=False; std too).
+IMG_NORM_VOVNET = {"mean": (103.530, 116.280, 123.675), "std": (57.375, 57.120, 58.395), "to_rgb": False}
 
 _BLOCKS = {50: (3, 4, 6, 3), 101: (3, 4, 23, 3)}
+
+
+class _VoVSpec(NamedTuple):
+    stem: tuple[int, int, int]
+    stage_conv_ch: tuple[int, int, int, int]
+    stage_out_ch: tuple[int, int, int, int]
+    layer_per_block: int
+    block_per_stage: tuple[int, int, int, int]
+
+
+#: vovnet.py ``VoVNet99_eSE`` (``_STAGE_SPECS["V-99-eSE"]``; ``dw`` False; its ``eSE`` flag is never read:
+#: every ``_OSA_module`` builds and applies its ``ese``).
+_V99 = _VoVSpec((64, 64, 128), (128, 160, 192, 224), (256, 512, 768, 1024), 5, (1, 3, 9, 3))
+_RESNET_FPN_IN = (256, 512, 1024, 2048)
 _BN_EPS = 1e-5  # nn.BatchNorm2d default (mmdet BN2d)
 _LN_EPS = 1e-5  # nn.LayerNorm default (mmcv build_norm_layer "LN")
 
@@ -137,8 +173,11 @@ class OriginalConfig:
     ``fallback_on_stride=False``, 900 queries, 6 layers, 256 dims, FFN 512, 8 heads, 1 point, 4 levels).
     The backbone widths are always the standard ones (64 base channels); ``embed_dims`` sets the FPN's
     output channels and the transformer width together, as in the original.
+    ``backbone`` "resnet" (``depth`` 50 / 101, ``style``, ``stage_with_dcn``) or "vovnet" (V-99-eSE: ``depth``
+    99, no DCN; ``style`` unused), whose FPN takes all four stages (start_level=0) instead of the last three.
     """
 
+    backbone: str = "resnet"
     depth: int = 101
     style: str = "caffe"
     stage_with_dcn: tuple[bool, bool, bool, bool] = (False, False, True, True)
@@ -156,7 +195,12 @@ class OriginalConfig:
     pc_range: tuple[float, ...] = field(default=PC_RANGE)
 
     def __post_init__(self) -> None:
-        if self.depth not in _BLOCKS:
+        if self.backbone not in ("resnet", "vovnet"):
+            raise ValueError(f"backbone: expected 'resnet' or 'vovnet', got {self.backbone!r}")
+        if self.backbone == "vovnet":
+            if self.depth != 99 or any(self.stage_with_dcn):
+                raise ValueError("vovnet: only V-99-eSE (depth 99), without DCN")
+        elif self.depth not in _BLOCKS:
             raise ValueError(
                 f"depth: expected one of {sorted(_BLOCKS)} (Bottleneck ResNets), got {self.depth}"
             )
@@ -170,6 +214,16 @@ class OriginalConfig:
 R101_DCN = OriginalConfig()
 #: The same detector on a plain ResNet-50, pytorch style (stride on the 3x3 conv), no DCN.
 R50 = OriginalConfig(depth=50, style="pytorch", stage_with_dcn=(False, False, False, False))
+#: The published VoVNet model (detr3d_vovnet_gridmask_det_final_trainval_cbgs.py): DD3D's V-99-eSE.
+VOVNET99 = OriginalConfig(backbone="vovnet", depth=99, style="pytorch", stage_with_dcn=(False,) * 4)
+
+
+def _fpn_layout(cfg: OriginalConfig) -> tuple[tuple[int, ...], int]:
+    """(FPN in_channels, start_level) of the config: ResNet (256, 512, 1024, 2048) from level 1, VoVNet
+    (256, 512, 768, 1024) from level 0."""
+    if cfg.backbone == "vovnet":
+        return _V99.stage_out_ch, 0
+    return _RESNET_FPN_IN, 1
 
 
 def config_from_state_dict(
@@ -177,27 +231,45 @@ def config_from_state_dict(
 ) -> OriginalConfig:
     """Read depth, DCN stages, dims, queries, layers, FFN width and points off the tensors' keys and shapes.
 
-    ``style`` is not recorded in the weights: default "caffe" for ResNet-101 (the published model), else
-    "pytorch". ``overrides`` (e.g. ``num_heads``, ``pc_range``) are passed on.
+    A ``stem.stem_1/conv.weight`` key means the VoVNet (its blocks per stage and layers per block are checked
+    against V-99-eSE). ``style`` is not recorded in the weights: default "caffe" for ResNet-101 (the
+    published model), else "pytorch". ``overrides`` (e.g. ``num_heads``, ``pc_range``) are passed on.
     """
     sd = state_dict
-    counts = []
-    for s in range(1, 5):
-        blocks = {int(m.group(1)) for k in sd if (m := re.match(rf"^img_backbone\.layer{s}\.(\d+)\.", k))}
-        counts.append(len(blocks))
-    depth = next((d for d, b in _BLOCKS.items() if tuple(counts) == b), None)
-    if depth is None:
-        raise ValueError(f"img_backbone: blocks per stage {tuple(counts)} match no ResNet-50/101")
-    dcn = tuple(
-        any(re.match(rf"^img_backbone\.layer{s}\.\d+\.conv2\.conv_offset\.", k) for k in sd)
-        for s in range(1, 5)
-    )
+    backbone = "resnet"
+    if "img_backbone.stem.stem_1/conv.weight" in sd:
+        backbone, depth, dcn = "vovnet", 99, (False,) * 4
+        counts = tuple(
+            len({m.group(1) for k in sd if (m := re.match(rf"^img_backbone\.stage{s}\.OSA{s}_(\d+)\.", k))})
+            for s in range(2, 6)
+        )
+        layers = {
+            m.group(1) for k in sd if (m := re.match(r"^img_backbone\.stage2\.OSA2_1\.layers\.(\d+)\.", k))
+        }
+        if counts != _V99.block_per_stage or len(layers) != _V99.layer_per_block:
+            raise ValueError(
+                f"img_backbone: VoVNet blocks per stage {counts}, {len(layers)} layers: not V-99"
+            )
+        style = style or "pytorch"
+    else:
+        counts = []
+        for s in range(1, 5):
+            blocks = {int(m.group(1)) for k in sd if (m := re.match(rf"^img_backbone\.layer{s}\.(\d+)\.", k))}
+            counts.append(len(blocks))
+        depth = next((d for d, b in _BLOCKS.items() if tuple(counts) == b), None)
+        if depth is None:
+            raise ValueError(f"img_backbone: blocks per stage {tuple(counts)} match no ResNet-50/101")
+        dcn = tuple(
+            any(re.match(rf"^img_backbone\.layer{s}\.\d+\.conv2\.conv_offset\.", k) for k in sd)
+            for s in range(1, 5)
+        )
     query = sd["pts_bbox_head.query_embedding.weight"]
     prefix = "pts_bbox_head.transformer.decoder.layers."
     layers = {int(m.group(1)) for k in sd if (m := re.match(rf"^{re.escape(prefix)}(\d+)\.", k))}
     attn_rows = int(sd[prefix + "0.attentions.1.attention_weights.weight"].shape[0])
     num_levels = int(overrides.pop("num_levels", 4))
     values: dict[str, Any] = {
+        "backbone": backbone,
         "depth": depth,
         "style": style if style is not None else ("caffe" if depth == 101 else "pytorch"),
         "stage_with_dcn": dcn,
@@ -374,9 +446,80 @@ def _resnet(x: Tensor, sd: Mapping[str, Tensor], cfg: OriginalConfig, trace: dic
     return outs
 
 
-def _fpn(inputs: Sequence[Tensor], sd: Mapping[str, Tensor], num_outs: int = 4) -> list[Tensor]:
-    """mmdet FPN.forward with start_level=1, add_extra_convs='on_output', relu_before_extra_convs=True."""
-    start_level = 1
+def _vov_unit(
+    x: Tensor, sd: Mapping[str, Tensor], p: str, stride: int, padding: int, trace: dict | None = None
+) -> Tensor:
+    """vovnet.py ``conv3x3`` (padding 1) / ``conv1x1`` (padding 0) as an nn.Sequential: ``{p}/conv``
+    (bias=False), ``{p}/norm`` (nn.BatchNorm2d, eval), ``{p}/relu``."""
+    x = F.conv2d(x, sd[p + "/conv.weight"], None, stride, padding)
+    if trace is not None and "calibrate" in trace:  # random_original_state_dict only
+        _calibrate_bn(x, sd, p + "/norm", trace["calibrate"])
+    return F.relu(_batch_norm(x, sd, p + "/norm"))
+
+
+def _ese(x: Tensor, sd: Mapping[str, Tensor], p: str, trace: dict | None) -> Tensor:
+    """eSEModule.forward: AdaptiveAvgPool2d(1), fc (1x1 conv with bias, channel -> channel), Hsigmoid
+    (``relu6(x + 3) / 6``), ``input * gate``."""
+    pooled = x.mean(dim=(2, 3), keepdim=True)
+    if trace is not None and "calibrate" in trace:  # random_original_state_dict only
+        _calibrate_ese(pooled, sd, p + ".fc")
+    gate = F.conv2d(pooled, sd[p + ".fc.weight"], sd[p + ".fc.bias"])
+    gate = F.relu6(gate + 3.0) / 6.0
+    if trace is not None:
+        trace.setdefault("ese_gate_std", []).append(float(gate.std()))
+        trace.setdefault("ese_gate_open", []).append(float(((gate > 0) & (gate < 1)).double().mean()))
+    return x * gate
+
+
+def _osa_module(
+    x: Tensor,
+    sd: Mapping[str, Tensor],
+    p: str,
+    module_name: str,
+    layer_per_block: int,
+    identity: bool,
+    trace: dict | None = None,
+) -> Tensor:
+    """_OSA_module.forward (depthwise=False, so no conv_reduction): the block input and each of the chained
+    ``layers`` (3x3 conv, BN, ReLU) concatenated, ``concat`` (1x1 conv, BN, ReLU), ``ese``, then ``+ input``
+    when ``identity`` (no ReLU after the sum)."""
+    identity_feat = x
+    output = [x]
+    for i in range(layer_per_block):
+        x = _vov_unit(x, sd, f"{p}.layers.{i}.{module_name}_{i}", 1, 1, trace)
+        output.append(x)
+    xt = _vov_unit(torch.cat(output, dim=1), sd, f"{p}.concat.{module_name}_concat", 1, 0, trace)
+    xt = _ese(xt, sd, p + ".ese", trace)
+    if identity:
+        xt = xt + identity_feat
+    return xt
+
+
+def _vovnet(x: Tensor, sd: Mapping[str, Tensor], trace: dict | None, spec: _VoVSpec = _V99) -> list[Tensor]:
+    """VoVNet.forward with out_features stage2..stage5 (the dict's insertion order, as extract_img_feat
+    lists it): stem (conv3x3 stride 2, 1, 2), then per ``_OSA_stage`` a ``Pooling`` MaxPool2d(3, 2,
+    ceil_mode=True) for stages 3-5, ``OSA{s}_1`` (no identity), ``OSA{s}_2`` ... (identity)."""
+    p = "img_backbone"
+    x = _vov_unit(x, sd, f"{p}.stem.stem_1", 2, 1, trace)
+    x = _vov_unit(x, sd, f"{p}.stem.stem_2", 1, 1, trace)
+    x = _vov_unit(x, sd, f"{p}.stem.stem_3", 2, 1, trace)
+    outs = []
+    for i, blocks in enumerate(spec.block_per_stage):
+        stage_num = i + 2
+        if stage_num != 2:
+            x = F.max_pool2d(x, kernel_size=3, stride=2, padding=0, ceil_mode=True)
+        for b in range(blocks):
+            name = f"OSA{stage_num}_{b + 1}"
+            x = _osa_module(x, sd, f"{p}.stage{stage_num}.{name}", name, spec.layer_per_block, b > 0, trace)
+        outs.append(x)
+    return outs
+
+
+def _fpn(
+    inputs: Sequence[Tensor], sd: Mapping[str, Tensor], num_outs: int = 4, start_level: int = 1
+) -> list[Tensor]:
+    """mmdet FPN.forward with add_extra_convs='on_output', relu_before_extra_convs=True: start_level=1 for the
+    ResNets (3 laterals + 1 extra stride-2 conv), 0 for the VoVNet (4 laterals, num_outs=4: no extra conv)."""
     used = len(inputs) - start_level
     laterals = [
         F.conv2d(
@@ -676,7 +819,9 @@ def original_forward(
     dict with ``state_dict`` is unwrapped); imgs (B, N, 3, H, W) normalised and padded; lidar2img
     (B, N, 4, 4); img_shape (H, W) as ``img_metas[0]['img_shape'][0]`` gives it (the padded size);
     config: None reads it off the state dict (`config_from_state_dict`; style caffe for R101, else pytorch).
-    ``trace`` (a dict) collects diagnostics: ``dcn_offset_std`` / ``dcn_mask_mean`` per DCN conv, ``feats``.
+    ``trace`` (a dict) collects diagnostics: ``dcn_offset_std`` / ``dcn_mask_mean`` per DCN conv,
+    ``ese_gate_std`` / ``ese_gate_open`` (fraction of eSE gates strictly inside (0, 1)) per OSA module,
+    ``backbone`` (the backbone's outputs) and ``feats`` (the neck's, (B, N, C, H, W)).
 
     Returns per decoder layer ``(cls_scores (B, Q, num_classes), bbox_preds (B, Q, code_size))``.
     """
@@ -691,7 +836,11 @@ def original_forward(
     lidar2img = lidar2img.double()
     B, N = imgs.shape[:2]
     # Detr3D.extract_img_feat: (B * N) images through img_backbone and img_neck, then (B, N, C, H, W)
-    feats = _fpn(_resnet(imgs.reshape(B * N, *imgs.shape[2:]), sd, config, trace), sd, config.num_levels)
+    x = imgs.reshape(B * N, *imgs.shape[2:])
+    backbone = _vovnet(x, sd, trace) if config.backbone == "vovnet" else _resnet(x, sd, config, trace)
+    feats = _fpn(backbone, sd, config.num_levels, _fpn_layout(config)[1])
+    if trace is not None:
+        trace["backbone"] = backbone
     mlvl_feats = [f.view(B, N, *f.shape[1:]) for f in feats]
     if trace is not None:
         trace["feats"] = mlvl_feats
@@ -804,21 +953,8 @@ def _put_ln(sd: dict, p: str, n: int, init: _Init) -> None:
     sd[p + ".bias"] = init.normal(n, std=0.1)
 
 
-def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0) -> dict[str, Tensor]:
-    """Every parameter and buffer of the original network for ``config``, seeded, float32, original keys
-    in the original module order (see the module docstring).
-
-    Scales: convs kaiming-normal; BN gamma in [0.5, 1.5] ([0.1, 0.5] on the residual branch's bn3 and the
-    projection shortcut, as trained ResNets), beta N(0, 0.2), running_mean N(0, 0.3), running_var in
-    [0.5, 2]; DCN ``conv_offset`` weights N(0, (0.02 / sqrt(fan_in))^2) and biases N(0, 0.4^2) on the 18
-    offset channels, N(0, 1) on the 9 mask logits (on caffe-normalised images: offsets of std ~0.5-1.5 px per
-    layer, masks away from 1/2);
-    linears xavier-uniform with N(0, 0.1) biases (attention_weights included: not the zero init);
-    LayerNorms 1 + N(0, 0.1) / N(0, 0.1); query embedding N(0, 1); last class bias near the 0.01 prior.
-    """
-    init = _Init(seed)
-    sd: dict[str, Tensor] = {}
-    # img_backbone (mmdet ResNet)
+def _put_resnet(sd: dict, config: OriginalConfig, init: _Init) -> None:
+    """img_backbone of the mmdet ResNet (see `random_original_state_dict`)."""
     sd["img_backbone.conv1.weight"] = init.conv(64, 3, 7)
     _put_bn(sd, "img_backbone.bn1", 64, init)
     inplanes = 64
@@ -842,10 +978,91 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
                 sd[p + ".downsample.0.weight"] = init.conv(planes * 4, inplanes, 1)
                 _put_bn(sd, p + ".downsample.1", planes * 4, init, gamma=(0.1, 0.5))
             inplanes = planes * 4
+
+
+def _put_vov_unit(sd: dict, p: str, out: int, inp: int, k: int, init: _Init) -> None:
+    sd[p + "/conv.weight"] = init.conv(out, inp, k)
+    _put_bn(sd, p + "/norm", out, init)
+
+
+def _put_vovnet(sd: dict, init: _Init, spec: _VoVSpec = _V99) -> None:
+    """img_backbone of the original VoVNet in module order: stem, then per stage and OSA module its
+    ``layers``, ``concat`` and ``ese.fc``; then one forward pass over two random VoVNet-normalised images
+    sets every BN's running statistics near the activations' (`_calibrate_bn`) and scales the eSE weights
+    (`_calibrate_ese`)."""
+    stem = spec.stem
+    _put_vov_unit(sd, "img_backbone.stem.stem_1", stem[0], 3, 3, init)
+    _put_vov_unit(sd, "img_backbone.stem.stem_2", stem[1], stem[0], 3, init)
+    _put_vov_unit(sd, "img_backbone.stem.stem_3", stem[2], stem[1], 3, init)
+    in_ch = stem[2]
+    for i, blocks in enumerate(spec.block_per_stage):
+        stage_num, stage_ch, concat_ch = i + 2, spec.stage_conv_ch[i], spec.stage_out_ch[i]
+        for b in range(blocks):
+            name = f"OSA{stage_num}_{b + 1}"
+            p = f"img_backbone.stage{stage_num}.{name}"
+            c = in_ch
+            for j in range(spec.layer_per_block):
+                _put_vov_unit(sd, f"{p}.layers.{j}.{name}_{j}", stage_ch, c, 3, init)
+                c = stage_ch
+            cat = in_ch + spec.layer_per_block * stage_ch
+            _put_vov_unit(sd, f"{p}.concat.{name}_concat", concat_ch, cat, 1, init)
+            sd[p + ".ese.fc.weight"] = init.normal(concat_ch, concat_ch, 1, 1, std=1.0 / math.sqrt(concat_ch))
+            sd[p + ".ese.fc.bias"] = init.normal(concat_ch, std=1.0)
+            in_ch = concat_ch
+    # calibration: a trained net's running statistics are those of its activations, else they drift with
+    # depth (stage 4 adds 8 identity blocks) and the late eSE gates saturate at 0 or 1
+    # (in float64, which this CPU build runs faster here; stored as float32)
+    mean = torch.tensor(IMG_NORM_VOVNET["mean"]).view(1, 3, 1, 1)
+    std = torch.tensor(IMG_NORM_VOVNET["std"]).view(1, 3, 1, 1)
+    images = (init.uniform(2, 3, 96, 160, low=0.0, high=255.0) - mean) / std
+    work = {k: (v.double() if v.is_floating_point() else v) for k, v in sd.items()}
+    with torch.no_grad():
+        _vovnet(images.double(), work, {"calibrate": init}, spec)
+    sd.update({k: (v.float() if v.is_floating_point() else v) for k, v in work.items()})
+
+
+def _calibrate_bn(x: Tensor, sd: dict, p: str, init: _Init) -> None:
+    """Running statistics near the batch's own: mean + N(0, (0.1 sd)^2), var x U(0.8, 1.25) per channel."""
+    n = x.shape[1]
+    mean = x.mean(dim=(0, 2, 3))
+    var = x.var(dim=(0, 2, 3))
+    sd[p + ".running_mean"] = mean + init.normal(n, std=0.1).to(x.dtype) * var.sqrt()
+    sd[p + ".running_var"] = var * init.uniform(n, low=0.8, high=1.25).to(x.dtype)
+
+
+def _calibrate_ese(pooled: Tensor, sd: dict, p: str) -> None:
+    """Scale the eSE fc weight so that its weight term has std 1.5 over the batch's pooled features (plus the
+    N(0, 1) bias: most gates inside hsigmoid's linear range (-3, 3), spread over (0, 1))."""
+    weight = sd[p + ".weight"]
+    spread = F.conv2d(pooled, weight).std()
+    sd[p + ".weight"] = weight * (1.5 / spread)
+
+
+def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0) -> dict[str, Tensor]:
+    """Every parameter and buffer of the original network for ``config``, seeded, float32, original keys
+    in the original module order (see the module docstring).
+
+    Scales: convs kaiming-normal; BN gamma in [0.5, 1.5] ([0.1, 0.5] on the residual branch's bn3 and the
+    projection shortcut, as trained ResNets), beta N(0, 0.2), running_mean N(0, 0.3), running_var in
+    [0.5, 2]; DCN ``conv_offset`` weights N(0, (0.02 / sqrt(fan_in))^2) and biases N(0, 0.4^2) on the 18
+    offset channels, N(0, 1) on the 9 mask logits (on caffe-normalised images: offsets of std ~0.5-1.5 px per
+    layer, masks away from 1/2);
+    linears xavier-uniform with N(0, 0.1) biases (attention_weights included: not the zero init);
+    LayerNorms 1 + N(0, 0.1) / N(0, 0.1); query embedding N(0, 1); last class bias near the 0.01 prior.
+    VoVNet (``config.backbone == "vovnet"``): convs kaiming-normal, BN gamma in [0.5, 1.5] and beta N(0, 0.2)
+    with running statistics calibrated on two random images (batch mean + N(0, (0.1 sd)^2), batch var x
+    U(0.8, 1.25)), eSE fc biases N(0, 1) and weights scaled to a pre-activation spread of 1.5 there.
+    """
+    init = _Init(seed)
+    sd: dict[str, Tensor] = {}
+    if config.backbone == "vovnet":
+        _put_vovnet(sd, init)
+    else:
+        _put_resnet(sd, config, init)
     # img_neck (mmdet FPN, ConvModule keys)
     C = config.embed_dims
-    in_channels = [256, 512, 1024, 2048]
-    for i, cin in enumerate(in_channels[1:]):
+    in_channels, start_level = _fpn_layout(config)
+    for i, cin in enumerate(in_channels[start_level:]):
         sd[f"img_neck.lateral_convs.{i}.conv.weight"] = init.normal(
             C, cin, 1, 1, std=math.sqrt(3.0 / (cin + C))
         )

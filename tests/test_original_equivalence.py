@@ -3,26 +3,34 @@ WangYueFt/detr3d + mmcv 1.x + mmdet 2.x, independent of this package) against ``
 ``detr3d.load_model`` on the same random original weights and the same 6-camera input, in float64.
 
 First self-checks of the oracle (each can fail): its feature_sampling against a hand projection, its DCNv2
-against hand-computed taps and plain convolutions, its decoder against a brute-force sort, its key names.
-Then the equivalence, per decoder layer and after decoding, for a plain ResNet-50 (pytorch style) and the
-published ResNet-101-DCN (caffe style) configuration.
+against hand-computed taps and plain convolutions, its VoVNet OSA module against a hand-written conv / BN /
+ReLU / eSE chain and its V-99 output strides and channels, its decoder against a brute-force sort, its key
+names. Then the equivalence, per decoder layer and after decoding, for a plain ResNet-50 (pytorch style), the
+published ResNet-101-DCN (caffe style) and the published VoVNet-99 (DD3D's V-99-eSE, BGR mean / std)
+configuration.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
 from original_detr3d import (  # tests/ is on sys.path
+    IMG_NORM_CAFFE,
+    IMG_NORM_VOVNET,
     ORIGINAL_CLASSES,
     PC_RANGE,
     POST_CENTER_RANGE,
     R50,
     R101_DCN,
+    VOVNET99,
     _dcn_pack,
+    _osa_module,
+    _vovnet,
     config_from_state_dict,
     feature_sampling,
     modulated_deform_conv2d,
@@ -139,6 +147,109 @@ def test_dcn_pack_splits_offsets_and_mask_as_mmcv():
     off[:, :9] = 1.0
     ref = modulated_deform_conv2d(x, off, torch.ones(1, 9, 6, 6, dtype=DT), w)
     torch.testing.assert_close(_dcn_pack(x, sd, "c", 1, None), ref, rtol=1e-9, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------------- oracle: VoVNet
+
+
+def _hand_bn(x: torch.Tensor, w, b, mean, var, eps: float = 1e-5) -> torch.Tensor:
+    """Eval-mode BatchNorm2d written out: (x - running_mean) / sqrt(running_var + eps) * weight + bias."""
+    shape = (1, -1, 1, 1)
+    return (x - mean.view(shape)) / torch.sqrt(var.view(shape) + eps) * w.view(shape) + b.view(shape)
+
+
+@pytest.mark.parametrize("identity", [False, True])
+def test_osa_module_matches_a_hand_written_chain(identity):
+    """One OSA module (2 layers, stage_ch 2, concat_ch 4) on a 2 x 4 x 5 x 6 input, against conv -> BN -> ReLU
+    twice, the concat of input and both outputs -> 1x1 conv -> BN -> ReLU, x * clamp((fc(mean) + 3) / 6, 0, 1)
+    and (identity) + input; the fc biases put one gate at 0, one at 1 and two inside."""
+    gen = torch.Generator().manual_seed(4)
+
+    def rnd(*shape, low=-1.0, high=1.0):
+        return torch.rand(*shape, generator=gen, dtype=DT) * (high - low) + low
+
+    cin, stage, out = 4, 2, 4
+    x = rnd(2, cin, 5, 6, low=-2.0, high=2.0)
+    sd, bns = {}, {}
+    name, p = "OSA3_2", "img_backbone.stage3.OSA3_2"
+    units = [(f"{p}.layers.0.{name}_0", stage, cin, 3), (f"{p}.layers.1.{name}_1", stage, stage, 3)]
+    units.append((f"{p}.concat.{name}_concat", out, cin + 2 * stage, 1))
+    for unit, o, i, k in units:
+        sd[unit + "/conv.weight"] = rnd(o, i, k, k)
+        bn = (rnd(o, low=0.5, high=1.5), rnd(o), rnd(o), rnd(o, low=0.5, high=2.0))
+        bns[unit] = bn
+        for field, value in zip(("weight", "bias", "running_mean", "running_var"), bn, strict=True):
+            sd[f"{unit}/norm.{field}"] = value
+    sd[p + ".ese.fc.weight"] = rnd(out, out, 1, 1, low=-0.05, high=0.05)
+    sd[p + ".ese.fc.bias"] = torch.tensor([-5.0, 5.0, 0.4, -1.1], dtype=DT)
+
+    def unit(inp, u, pad):
+        return torch.clamp(_hand_bn(F.conv2d(inp, sd[u + "/conv.weight"], padding=pad), *bns[u]), min=0)
+
+    y1 = unit(x, units[0][0], 1)
+    y2 = unit(y1, units[1][0], 1)
+    c = unit(torch.cat((x, y1, y2), 1), units[2][0], 0)
+    pooled = c.mean(dim=(2, 3))  # (2, 4)
+    gate = torch.clamp(
+        (pooled @ sd[p + ".ese.fc.weight"][:, :, 0, 0].T + sd[p + ".ese.fc.bias"] + 3) / 6, 0, 1
+    )
+    expected = c * gate[:, :, None, None] + (x if identity else 0.0)
+    trace: dict = {}
+    got = _osa_module(x, sd, p, name, 2, identity, trace)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+    assert gate[:, 0].eq(0).all() and gate[:, 1].eq(1).all() and ((gate[:, 2:] > 0) & (gate[:, 2:] < 1)).all()
+    assert trace["ese_gate_open"] == [0.5]
+
+
+@functools.cache
+def _random_state(name: str) -> dict[str, torch.Tensor]:
+    """The random original weights of a case (shared by the tests that need them; nobody mutates them)."""
+    return random_original_state_dict(CASES[name], seed=11)
+
+
+def test_vovnet99_keys_strides_and_channels():
+    """The V-99-eSE state dict (626 tensors, 69,523,520 parameters, as the original module has) and its stage
+    outputs' shapes (strides 4, 8, 16, 32; channels 256, 512, 768, 1024; the ceil-mode pooling's sizes)."""
+    sd = _random_state("vovnet99")
+    backbone = {k: v for k, v in sd.items() if k.startswith("img_backbone.")}
+    assert len(backbone) == 626
+    buffers = ("running_mean", "running_var", "num_batches_tracked")
+    assert sum(v.numel() for k, v in backbone.items() if not k.endswith(buffers)) == 69_523_520
+    shapes = {
+        "stem.stem_1/conv.weight": (64, 3, 3, 3),
+        "stem.stem_3/conv.weight": (128, 64, 3, 3),
+        "stem.stem_3/norm.num_batches_tracked": (),
+        "stage2.OSA2_1.layers.0.OSA2_1_0/conv.weight": (128, 128, 3, 3),
+        "stage2.OSA2_1.concat.OSA2_1_concat/conv.weight": (256, 768, 1, 1),
+        "stage2.OSA2_1.ese.fc.weight": (256, 256, 1, 1),
+        "stage2.OSA2_1.ese.fc.bias": (256,),
+        "stage3.OSA3_1.layers.0.OSA3_1_0/conv.weight": (160, 256, 3, 3),
+        "stage3.OSA3_2.layers.4.OSA3_2_4/norm.running_var": (160,),
+        "stage3.OSA3_3.concat.OSA3_3_concat/conv.weight": (512, 512 + 5 * 160, 1, 1),
+        "stage4.OSA4_9.concat.OSA4_9_concat/norm.running_mean": (768,),
+        "stage5.OSA5_1.layers.0.OSA5_1_0/conv.weight": (224, 768, 3, 3),
+        "stage5.OSA5_3.ese.fc.weight": (1024, 1024, 1, 1),
+    }
+    for key, shape in shapes.items():
+        assert tuple(sd["img_backbone." + key].shape) == shape, key
+    assert not [k for k in backbone if "Pooling" in k or "conv_reduction" in k or "layers.5." in k]
+    assert sum(k.endswith(".ese.fc.bias") for k in backbone) == 1 + 3 + 9 + 3
+    assert sum(k.endswith("/norm.num_batches_tracked") for k in backbone) == 3 + 16 * 6
+    neck = {k: tuple(v.shape) for k, v in sd.items() if k.startswith("img_neck.")}
+    assert len(neck) == 16 and "img_neck.fpn_convs.4.conv.weight" not in neck
+    assert [neck[f"img_neck.lateral_convs.{i}.conv.weight"][1] for i in range(4)] == [256, 512, 768, 1024]
+    assert config_from_state_dict(sd) == CASES["vovnet99"]
+    # the published test inputs (PadMultiViewImage(size_divisor=32): 928 x 1600) and the unpadded 900 x 1600,
+    # shapes only (meta tensors)
+    meta = {k: v.to(device="meta", dtype=DT) for k, v in backbone.items()}
+    for size, expected in (
+        ((96, 160), [(24, 40), (12, 20), (6, 10), (3, 5)]),
+        ((928, 1600), [(232, 400), (116, 200), (58, 100), (29, 50)]),
+        ((900, 1600), [(225, 400), (112, 200), (56, 100), (28, 50)]),
+    ):
+        outs = _vovnet(torch.empty(1, 3, *size, dtype=DT, device="meta"), meta, None)
+        assert [tuple(o.shape[2:]) for o in outs] == expected, size
+        assert [o.shape[1] for o in outs] == [256, 512, 768, 1024]
 
 
 # ------------------------------------------------------------------------------------ oracle: decode
@@ -258,13 +369,24 @@ SMALL = {"embed_dims": 64, "num_query": 100, "num_layers": 6}  # 100 queries x 1
 CASES = {
     "r50": dataclasses.replace(R50, **SMALL),
     "r101_dcn": dataclasses.replace(R101_DCN, **SMALL),
+    "vovnet99": dataclasses.replace(VOVNET99, **SMALL),  # the full V-99 depth (1 / 3 / 9 / 3 OSA modules)
+}
+#: (the converted checkpoint's model_config backbone / normalization; the network input's mean, std, BGR)
+EXPECTED_INPUT = {
+    "r50": ("resnet", "pytorch", (123.675, 116.28, 103.53), (58.395, 57.12, 57.375), False),
+    "r101_dcn": ("resnet", "caffe", IMG_NORM_CAFFE["mean"], IMG_NORM_CAFFE["std"], True),
+    # the VoVNet config's img_norm_cfg: to_rgb=False on mmcv's BGR images, mean and std in B, G, R order
+    "vovnet99": ("vovnet", "dd3d", IMG_NORM_VOVNET["mean"], IMG_NORM_VOVNET["std"], True),
 }
 PERM = [CLASSES.index(name) for name in ORIGINAL_CLASSES]  # original label i = project label PERM[i]
 
 
-def _inputs(batch: int, seed: int = 3) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
-    """``batch`` (1 or 2) samples of the real rig (the second turned by 30 deg about z), caffe-normalised
-    random BGR images."""
+def _inputs(
+    batch: int, mean: tuple[float, ...], std: tuple[float, ...], seed: int = 3
+) -> tuple[torch.Tensor, torch.Tensor, tuple[int, int]]:
+    """``batch`` (1 or 2) samples of the real rig (the second turned by 30 deg about z): random 0-255 images
+    in the network's channel order, ``(pixel - mean) / std``, zero in the padding (PadMultiViewImage pads
+    the normalised image with 0)."""
     rig = camera_rig(image_size=IMAGE_SIZE)
     H, W = rig.padded_size
     l2i = torch.from_numpy(rig.lidar2img).to(DT)
@@ -274,8 +396,9 @@ def _inputs(batch: int, seed: int = 3) -> tuple[torch.Tensor, torch.Tensor, tupl
     lidar2img = torch.stack((l2i, l2i @ turn))[:batch]
     gen = torch.Generator().manual_seed(seed)
     pixels = torch.rand(batch, 6, 3, H, W, generator=gen, dtype=DT) * 255.0
-    mean = torch.tensor((103.530, 116.280, 123.675), dtype=DT).view(1, 1, 3, 1, 1)
-    imgs = pixels - mean
+    imgs = (pixels - torch.tensor(mean, dtype=DT).view(1, 1, 3, 1, 1)) / torch.tensor(std, dtype=DT).view(
+        1, 1, 3, 1, 1
+    )
     imgs[..., IMAGE_SIZE[0] :, :] = 0.0
     return imgs, lidar2img, (H, W)
 
@@ -307,31 +430,61 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
         # (To tell a DCN mismatch from the rest, zero every conv_offset tensor and set the 9 mask-logit biases
         # to 40: sigmoid(40) == 1.0 in float64, so the original then equals plain 3x3 convolutions.)
         "r101_dcn",
+        # The published VoVNet model: V-99-eSE, FPN on all four stages (strides 4-32), BGR mean / std input.
+        "vovnet99",
     ],
 )
 def both(request, tmp_path_factory):
-    """(name, original per-layer outputs, this project's per-layer outputs, its decoded predictions)."""
+    """(name, original per-layer outputs, this project's per-layer outputs, its decoded predictions, the
+    original's trace)."""
     name = request.param
     config = CASES[name]
-    state = random_original_state_dict(config, seed=11)
+    state = _random_state(name)
     folder = tmp_path_factory.mktemp(name)
     src, out = folder / "original.pth", folder / "converted.pth"
     torch.save({"meta": {"CLASSES": list(ORIGINAL_CLASSES)}, "state_dict": state}, src)
     assert main(["convert-checkpoint", str(src), str(out)]) == 0
+    backbone, normalization, mean, std, to_bgr = EXPECTED_INPUT[name]
+    model_config = torch.load(out, map_location="cpu", weights_only=True)["model_config"]
+    assert (model_config["backbone"], model_config["normalization"]) == (backbone, normalization)
     model = detr3d.load_model(out).double()
     assert not model.training
-    imgs, lidar2img, img_shape = _inputs(2 if name == "r50" else 1)  # batching once; R101 runs are slower
-    original = original_forward(state, imgs, lidar2img, img_shape, config)
+    # the input convention the converted model asks for is the one the original config normalises with
+    assert model.normalization.to_bgr is to_bgr
+    torch.testing.assert_close(
+        torch.tensor(model.normalization.mean, dtype=DT), torch.tensor(mean, dtype=DT), rtol=0, atol=1e-9
+    )
+    torch.testing.assert_close(
+        torch.tensor(model.normalization.std, dtype=DT), torch.tensor(std, dtype=DT), rtol=0, atol=1e-9
+    )
+    imgs, lidar2img, img_shape = _inputs(2 if name == "r50" else 1, mean, std)  # batching once
+    trace: dict = {}
+    original = original_forward(state, imgs, lidar2img, img_shape, config, trace=trace)
     with torch.no_grad():
         ours = model(imgs, lidar2img, img_shape)
     # what model.predict returns, without running the network a second time
     last = ours[-1]
     predictions = decode_predictions(last["cls_logits"], last["box_code"], max_num=300)
-    return name, original, ours, predictions
+    return name, original, ours, predictions, trace
+
+
+@pytest.mark.parametrize("both", ["vovnet99"], indirect=True)
+def test_random_vovnet_weights_exercise_the_ese(both):
+    """On the equivalence inputs the random V-99 is a working network: stage outputs of order 1 at strides
+    4-32 and eSE gates mostly inside (0, 1), neither all 1 (eSE a no-op) nor all 0 (the block's branch cut)."""
+    *_, trace = both
+    shapes = [tuple(o.shape[1:]) for o in trace["backbone"]]
+    assert shapes == [(256, 24, 40), (512, 12, 20), (768, 6, 10), (1024, 3, 5)]
+    stds = [float(o.std()) for o in trace["backbone"]]
+    gate_open = torch.tensor(trace["ese_gate_open"])
+    print(f"\nvovnet99: stage output std {[round(v, 2) for v in stds]}; eSE gates in (0, 1): {gate_open}")
+    assert all(0.1 < v < 5.0 for v in stds), stds
+    assert len(gate_open) == 16 and gate_open.median() > 0.7 and gate_open.min() > 0.2, gate_open
+    assert min(trace["ese_gate_std"]) > 0.1
 
 
 def test_every_decoder_layer_matches_the_original(both):
-    name, original, ours, _ = both
+    name, original, ours, *_ = both
     assert len(ours) == len(original) == CASES[name].num_layers
     report = []
     for layer, ((cls, box), out) in enumerate(zip(original, ours, strict=True)):
@@ -348,7 +501,7 @@ def test_every_decoder_layer_matches_the_original(both):
 
 
 def test_decoded_detections_match_the_original(both):
-    name, original, ours, predictions = both
+    name, original, ours, predictions, _ = both
     cls, box = original[-1]
     decoded = original_decode(cls, box, max_num=300, post_center_range=POST_CENTER_RANGE)
     per_query = decode_code(ours[-1]["box_code"])  # (B, Q, 9): this project's boxes of every query

@@ -98,3 +98,197 @@ def test_bad_feats_name_the_argument():
         SharedFeatures(torch.zeros(1, 1, 1, 2, 2))
     with pytest.raises(ValueError, match="feats"):
         SharedFeatures([])
+
+
+# --- Every autograd pattern gives the gradients of plain calls --------------------------------------------------
+# A backward pass that does not reach the features (torch.autograd.grad on points or weights, backward(inputs=...))
+# still runs every sampling call's backward; only a pass that reaches the features may scatter into the shared
+# buffer, or the next pass hands autograd its own taps plus the leftovers (2x gradients).
+
+
+def _layer_outputs(sampler, levels, points, lidar2img, weights, layers: int):
+    """`layers` calls on the same levels with different points, as the decoder's layers make them."""
+    outs = []
+    for layer in range(layers):
+        out, _ = sampler(levels, points * (0.9 + 0.05 * layer), lidar2img, IMAGE, PC_RANGE, weights)
+        outs.append(out)
+    return outs
+
+
+def _loss(outs, phase: float = 0.0):
+    total = 0
+    for i, out in enumerate(outs):
+        ramp = torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view(out.shape)
+        total = total + (out * torch.cos(ramp * (i + 1) + phase)).sum()
+    return total
+
+
+def _pattern_grad(subset):
+    """torch.autograd.grad on a subset of the inputs (retaining the graph), then a full backward."""
+
+    def run(loss, feats, points, weights):
+        chosen = {"points": [points], "weights": [weights], "feats": feats, "feats+points": [*feats, points]}
+        got = torch.autograd.grad(loss(), chosen[subset], retain_graph=True)
+        untouched = [t.grad for t in (*feats, points, weights)]
+        assert all(g is None for g in untouched), "autograd.grad must not touch .grad"
+        loss().backward()
+        return list(got)
+
+    return run
+
+
+def _pattern_backward_inputs(subset):
+    """backward(inputs=...) on a subset first: only those get .grad; then a full backward."""
+
+    def run(loss, feats, points, weights):
+        chosen = {"points": [points], "weights": [weights]}[subset]
+        loss().backward(inputs=chosen, retain_graph=True)
+        first = [t.grad.clone() if t.grad is not None else None for t in (*feats, points, weights)]
+        assert all(first[i] is None for i in range(len(feats))), "features must get nothing"
+        loss().backward()
+        return first
+
+    return run
+
+
+def _pattern_retain_twice(loss, feats, points, weights):
+    loss().backward(retain_graph=True)
+    first = [t.grad.clone() for t in (*feats, points, weights)]
+    loss().backward()
+    return first
+
+
+def _pattern_two_losses(loss, feats, points, weights):
+    """Two losses on the same forward: all layers, then only some of them."""
+    loss().backward(retain_graph=True)
+    loss(second=True).backward()
+    return []
+
+
+PATTERNS = {
+    "grad-points": _pattern_grad("points"),
+    "grad-weights": _pattern_grad("weights"),
+    "grad-feats": _pattern_grad("feats"),
+    "grad-feats+points": _pattern_grad("feats+points"),
+    "backward-inputs-points": _pattern_backward_inputs("points"),
+    "backward-inputs-weights": _pattern_backward_inputs("weights"),
+    "retain-twice": _pattern_retain_twice,
+    "two-losses": _pattern_two_losses,
+}
+
+
+def _run_pattern(pattern: str, mode: str, layers: int, channels_last: bool = False, dtype=torch.float64):
+    """The pattern's intermediate results, then every input's final .grad."""
+    feats, points, lidar2img, weights = _problem(channels_last, dtype=dtype)
+    feats = [f.clone().requires_grad_() for f in feats]
+    points.requires_grad_()
+    weights.requires_grad_()
+    levels = SharedFeatures(feats) if mode == "shared" else feats
+    sampler = reference.feature_sampling if mode == "reference" else detr3d_ops.feature_sampling
+    outs = _layer_outputs(sampler, levels, points, lidar2img, weights, layers)
+
+    def loss(second: bool = False):
+        return _loss(outs[1::2] or outs, phase=0.5) if second else _loss(outs)
+
+    got = PATTERNS[pattern](loss, feats, points, weights)
+    if mode == "shared":
+        assert levels._grads is None  # every buffer handed to autograd, none left for a later pass
+    return got + [t.grad for t in (*feats, points, weights)]
+
+
+def _assert_same(got, expected, rtol, atol):
+    assert len(got) == len(expected)
+    for i, (a, b) in enumerate(zip(got, expected, strict=True)):
+        assert (a is None) == (b is None), f"result {i}: {a is None=} but {b is None=}"
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=rtol, atol=atol, msg=lambda m, i=i: f"result {i}: {m}")
+
+
+@pytest.mark.parametrize("layers", [1, 3, 6])
+@pytest.mark.parametrize("pattern", list(PATTERNS))
+def test_every_autograd_pattern_matches_plain_calls(pattern, layers):
+    plain = _run_pattern(pattern, "plain", layers)
+    shared = _run_pattern(pattern, "shared", layers)
+    _assert_same(shared, plain, rtol=1e-12, atol=1e-12)
+    # Points and weights never go through the buffer: the very same kernels and sums as plain calls.
+    num_feats = 3
+    for a, b in [(shared[-2], plain[-2]), (shared[-1], plain[-1])]:
+        assert torch.equal(a, b)
+    assert all(g.abs().sum() > 0 for g in shared[-num_feats - 2 :])
+
+
+@pytest.mark.parametrize("pattern", list(PATTERNS))
+def test_every_autograd_pattern_matches_the_reference_chain(pattern):
+    reference_grads = _run_pattern(pattern, "reference", layers=3)
+    shared = _run_pattern(pattern, "shared", layers=3)
+    _assert_same(shared, reference_grads, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("pattern", ["grad-points", "two-losses", "retain-twice"])
+def test_every_autograd_pattern_matches_plain_calls_in_float32_channels_last(pattern):
+    plain = _run_pattern(pattern, "plain", 6, channels_last=True, dtype=torch.float32)
+    shared = _run_pattern(pattern, "shared", 6, channels_last=True, dtype=torch.float32)
+    _assert_same(shared, plain, rtol=1e-6, atol=1e-6)
+
+
+def test_retained_graph_accumulates_exactly_twice():
+    once = _run_pattern("retain-twice", "shared", layers=6)
+    # The first pass's .grad (cloned) doubled is, bit for bit, the final .grad: both passes filled fresh buffers.
+    for first, final in zip(once[:5], once[5:], strict=True):
+        assert torch.equal(first * 2, final)
+
+
+@pytest.mark.parametrize("wanted", ["points", "weights"])
+def test_passes_not_reaching_the_features_allocate_no_buffer(wanted, monkeypatch):
+    feats, points, lidar2img, weights = _problem(channels_last=False)
+    feats = [f.requires_grad_() for f in feats]
+    points.requires_grad_()
+    weights.requires_grad_()
+    shared = SharedFeatures(feats)
+    calls = []
+    accumulate = SharedFeatures._accumulate
+    monkeypatch.setattr(
+        SharedFeatures, "_accumulate", lambda self, *a: calls.append(1) or accumulate(self, *a)
+    )
+    loss = _loss(_layer_outputs(detr3d_ops.feature_sampling, shared, points, lidar2img, weights, 6))
+    (grad,) = torch.autograd.grad(loss, [points if wanted == "points" else weights], retain_graph=True)
+    assert grad.abs().sum() > 0
+    assert not calls and shared._grads is None and all(f.grad is None for f in feats)
+    loss.backward(inputs=[weights], retain_graph=True)
+    assert not calls and shared._grads is None and all(f.grad is None for f in feats)
+    loss.backward()
+    assert len(calls) == 6 and shared._grads is None and all(f.grad is not None for f in feats)
+
+
+def test_shared_gradients_are_deterministic_across_runs_and_threads():
+    threads = torch.get_num_threads()
+    try:
+        runs = []
+        for n in (1, 2, 2):
+            torch.set_num_threads(n)
+            runs.append(_run_pattern("two-losses", "shared", layers=6, dtype=torch.float32))
+    finally:
+        torch.set_num_threads(threads)
+    for run in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(run, runs[0], strict=True))
+
+
+def test_a_pass_stopped_half_way_leaves_nothing_for_the_next():
+    """An exception mid-pass (here in a hook, after some calls scattered) must not add to a retry's gradients."""
+
+    def run(mode: str):
+        feats, points, lidar2img, weights = _problem(channels_last=False)
+        feats = [f.requires_grad_() for f in feats]
+        levels = SharedFeatures(feats) if mode == "shared" else feats
+        outs = _layer_outputs(detr3d_ops.feature_sampling, levels, points, lidar2img, weights, 6)
+        loss = _loss(outs)
+        if mode == "shared":
+            handle = outs[0].register_hook(lambda g: (_ for _ in ()).throw(RuntimeError("stop")))
+            with pytest.raises(RuntimeError, match="stop"):
+                loss.backward(retain_graph=True)
+            handle.remove()
+            assert all(f.grad is None for f in feats)
+        loss.backward()
+        return [f.grad for f in feats]
+
+    _assert_same(run("shared"), run("plain"), rtol=1e-12, atol=1e-12)

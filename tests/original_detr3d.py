@@ -987,7 +987,7 @@ def _put_vov_unit(sd: dict, p: str, out: int, inp: int, k: int, init: _Init) -> 
 
 def _put_vovnet(sd: dict, init: _Init, spec: _VoVSpec = _V99) -> None:
     """img_backbone of the original VoVNet in module order: stem, then per stage and OSA module its
-    ``layers``, ``concat`` and ``ese.fc``; then one forward pass over two random VoVNet-normalised images
+    ``layers``, ``concat`` and ``ese.fc``; then one forward pass over six random VoVNet-normalised 96 x 160 images
     sets every BN's running statistics near the activations' (`_calibrate_bn`) and scales the eSE weights
     (`_calibrate_ese`)."""
     stem = spec.stem
@@ -1014,7 +1014,7 @@ def _put_vovnet(sd: dict, init: _Init, spec: _VoVSpec = _V99) -> None:
     # (in float64, which this CPU build runs faster here; stored as float32)
     mean = torch.tensor(IMG_NORM_VOVNET["mean"]).view(1, 3, 1, 1)
     std = torch.tensor(IMG_NORM_VOVNET["std"]).view(1, 3, 1, 1)
-    images = (init.uniform(2, 3, 96, 160, low=0.0, high=255.0) - mean) / std
+    images = (init.uniform(6, 3, 96, 160, low=0.0, high=255.0) - mean) / std
     work = {k: (v.double() if v.is_floating_point() else v) for k, v in sd.items()}
     with torch.no_grad():
         _vovnet(images.double(), work, {"calibrate": init}, spec)
@@ -1050,7 +1050,7 @@ def random_original_state_dict(config: OriginalConfig = R101_DCN, seed: int = 0)
     linears xavier-uniform with N(0, 0.1) biases (attention_weights included: not the zero init);
     LayerNorms 1 + N(0, 0.1) / N(0, 0.1); query embedding N(0, 1); last class bias near the 0.01 prior.
     VoVNet (``config.backbone == "vovnet"``): convs kaiming-normal, BN gamma in [0.5, 1.5] and beta N(0, 0.2)
-    with running statistics calibrated on two random images (batch mean + N(0, (0.1 sd)^2), batch var x
+    with running statistics calibrated on six random 96 x 160 images (batch mean + N(0, (0.1 sd)^2), batch var x
     U(0.8, 1.25)), eSE fc biases N(0, 1) and weights scaled to a pre-activation spread of 1.5 there.
     """
     init = _Init(seed)

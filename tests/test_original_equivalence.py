@@ -239,17 +239,12 @@ def test_vovnet99_keys_strides_and_channels():
     assert len(neck) == 16 and "img_neck.fpn_convs.4.conv.weight" not in neck
     assert [neck[f"img_neck.lateral_convs.{i}.conv.weight"][1] for i in range(4)] == [256, 512, 768, 1024]
     assert config_from_state_dict(sd) == CASES["vovnet99"]
-    # the published test inputs (PadMultiViewImage(size_divisor=32): 928 x 1600) and the unpadded 900 x 1600,
-    # shapes only (meta tensors)
-    meta = {k: v.to(device="meta", dtype=DT) for k, v in backbone.items()}
-    for size, expected in (
-        ((96, 160), [(24, 40), (12, 20), (6, 10), (3, 5)]),
-        ((928, 1600), [(232, 400), (116, 200), (58, 100), (29, 50)]),
-        ((900, 1600), [(225, 400), (112, 200), (56, 100), (28, 50)]),
-    ):
-        outs = _vovnet(torch.empty(1, 3, *size, dtype=DT, device="meta"), meta, None)
-        assert [tuple(o.shape[2:]) for o in outs] == expected, size
-        assert [o.shape[1] for o in outs] == [256, 512, 768, 1024]
+    # a 68 x 96 image: stage 2 is 17 x 24, so the Pooling's padding 0 (17 -> 8, not 9 as padding 1 would
+    # give) and its ceil_mode (8 -> 4 -> 2, not 3 -> 1) both show; 928 x 1600 gives 232 x 400 ... 29 x 50
+    double = {k: (v.double() if v.is_floating_point() else v) for k, v in backbone.items()}
+    image = torch.randn(1, 3, 68, 96, generator=torch.Generator().manual_seed(5), dtype=DT)
+    outs = _vovnet(image, double, None)
+    assert [tuple(o.shape[1:]) for o in outs] == [(256, 17, 24), (512, 8, 12), (768, 4, 6), (1024, 2, 3)]
 
 
 # ------------------------------------------------------------------------------------ oracle: decode

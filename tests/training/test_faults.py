@@ -228,4 +228,4 @@ def test_skip_bad_samples_is_a_command_line_flag(root):
     base = ["train", "--data", "nuscenes", "--root", str(root), "--version", VERSION, "--split", SPLIT]
     for flags, expected in (([], False), (["--skip-bad-samples"], True)):
         config = load_config("demo", _overrides(_parser().parse_args([*base, *flags])))
-        assert build_dataset(config.data).skip_bad_samples is expected
+        assert build_dataset(config.data, config.model.normalization).skip_bad_samples is expected

@@ -17,15 +17,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 from detr3d.models.dcn import ModulatedDeformConv2dPack, modulated_deform_conv2d
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_sampling import interleaved  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -48,22 +51,6 @@ QUICK = [
     Shape("small, stride 2", 1, 64, 58, 100, 2),
     Shape("small (layer4-like)", 1, 128, 15, 25),
 ]
-
-
-def interleaved(fns: dict[str, Callable[[], None]], reps: int, warmup: int) -> dict[str, dict[str, float]]:
-    """Time several functions in alternation; milliseconds (median, min, max) per function."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    samples: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(reps):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            samples[name].append((time.perf_counter() - start) * 1e3)
-    return {
-        name: {"median": statistics.median(v), "min": min(v), "max": max(v)} for name, v in samples.items()
-    }
 
 
 def make_case(shape: Shape, dtype: torch.dtype, seed: int = 0) -> dict[str, Callable[[], None]]:

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from detr3d.models.dcn import ModulatedDeformConv2dPack
 
-__all__ = ["FrozenBatchNorm2d", "ResNet"]
+__all__ = ["FrozenBatchNorm2d", "ResNet", "StagedBackbone"]
 
 #: depth -> (block kind, blocks per stage), as in the ResNet paper / torchvision.
 _ARCH: dict[int, tuple[str, tuple[int, int, int, int]]] = {
@@ -157,7 +157,34 @@ def _drop_fc(module: nn.Module, state_dict: dict[str, Any], prefix: str, *args: 
         del state_dict[key]
 
 
-class ResNet(nn.Module):
+class StagedBackbone(nn.Module):
+    """What mmdet's backbones share: ``frozen_stages`` (the modules of `_frozen_modules` get no gradients
+    and stay in eval mode) and ``norm_eval`` (every BatchNorm in eval mode during training)."""
+
+    norm_eval: bool
+
+    def _frozen_modules(self) -> list[nn.Module]:
+        raise NotImplementedError
+
+    def _freeze_stages(self) -> None:
+        for module in self._frozen_modules():
+            for p in module.parameters():
+                p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> StagedBackbone:
+        """Set train/eval mode, then force frozen stages (and, with norm_eval, all BatchNorms) to eval."""
+        super().train(mode)
+        if mode:
+            for module in self._frozen_modules():
+                module.eval()
+            if self.norm_eval:
+                for m in self.modules():
+                    if isinstance(m, nn.modules.batchnorm._BatchNorm):  # also SyncBatchNorm
+                        m.eval()
+        return self
+
+
+class ResNet(StagedBackbone):
     """ResNet-18/34/50/101 feature extractor (no pooling head, no ``fc``).
 
     Args:
@@ -260,23 +287,6 @@ class ResNet(nn.Module):
         if self.frozen_stages < 0:
             return []
         return [self.conv1, self.bn1] + [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
-
-    def _freeze_stages(self) -> None:
-        for module in self._frozen_modules():
-            for p in module.parameters():
-                p.requires_grad_(False)
-
-    def train(self, mode: bool = True) -> ResNet:
-        """Set train/eval mode, then force frozen stages (and, with norm_eval, all BatchNorms) to eval."""
-        super().train(mode)
-        if mode:
-            for module in self._frozen_modules():
-                module.eval()
-            if self.norm_eval:
-                for m in self.modules():
-                    if isinstance(m, nn.modules.batchnorm._BatchNorm):  # also SyncBatchNorm
-                        m.eval()
-        return self
 
     def forward(self, x: Tensor) -> list[Tensor]:
         """x: (B, 3, H, W) normalised images -> maps (B, out_channels[k], ~H / s, ~W / s), s = 4 * 2**idx.

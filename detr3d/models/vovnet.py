@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from detr3d.models.backbone import FrozenBatchNorm2d
+from detr3d.models.backbone import FrozenBatchNorm2d, StagedBackbone
 
 __all__ = ["STAGE_SPECS", "VoVNet", "VoVNetSpec"]
 
@@ -180,7 +180,7 @@ def _stage(
     return stage
 
 
-class VoVNet(nn.Module):
+class VoVNet(StagedBackbone):
     """VoVNetV2 feature extractor (DD3D / DETR3D), e.g. "V-99-eSE": maps of stages 2-5, 256..1024 channels.
 
     Args:
@@ -275,23 +275,6 @@ class VoVNet(nn.Module):
         if self.frozen_stages < 0:
             return []
         return [self.stem] + [getattr(self, f"stage{i + 1}") for i in range(1, self.frozen_stages + 1)]
-
-    def _freeze_stages(self) -> None:
-        for module in self._frozen_modules():
-            for p in module.parameters():
-                p.requires_grad_(False)
-
-    def train(self, mode: bool = True) -> VoVNet:
-        """Set train/eval mode, then force frozen stages (and, with norm_eval, all BatchNorms) to eval."""
-        super().train(mode)
-        if mode:
-            for module in self._frozen_modules():
-                module.eval()
-            if self.norm_eval:
-                for m in self.modules():
-                    if isinstance(m, nn.modules.batchnorm._BatchNorm):  # also SyncBatchNorm
-                        m.eval()
-        return self
 
     def forward(self, x: Tensor) -> list[Tensor]:
         """x: (B, input_ch, H, W) normalised images -> maps (B, out_channels[k], h_k, w_k).

@@ -28,7 +28,9 @@ from detr3d.config import (
     PRECISIONS,
     Config,
     DataConfig,
+    ModelConfig,
     load_config,
+    section_from_dict,
     shipped_configs,
 )
 from detr3d.convert import BOX_CONVENTIONS, ConversionError, convert_checkpoint
@@ -235,10 +237,15 @@ def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
             raise UsageError(f"--{name.replace('_', '-')}: expected a positive number, got {value}")
 
 
+def _recorded_normalization(ckpt: dict[str, Any]) -> str:
+    """The input normalisation a checkpoint's model config records (its ModelConfig default if absent)."""
+    return section_from_dict(ModelConfig, ckpt["model_config"], "model_config").normalization
+
+
 def _checkpoint_model(args: argparse.Namespace) -> tuple[torch.nn.Module, dict[str, Any]]:
     """The checkpoint's model on ``--device``; ``--normalization`` may only repeat what it records."""
     model, ckpt = model_from_checkpoint(args.checkpoint)
-    recorded = ckpt["model_config"].get("normalization", "pytorch")
+    recorded = _recorded_normalization(ckpt)
     if args.normalization is not None and args.normalization != recorded:
         raise UsageError(
             f"--normalization {args.normalization}: the checkpoint {args.checkpoint!r} records {recorded!r} "
@@ -264,8 +271,7 @@ def _eval_dataset(args: argparse.Namespace, ckpt: dict[str, Any]) -> Any:
         skip_bad_samples=args.skip_bad_samples,
     )
     seed = args.seed if args.seed is not None else info.get("seed", 0)
-    normalization = ckpt["model_config"].get("normalization", "pytorch")
-    return build_dataset(data, normalization, val=True, seed=seed)
+    return build_dataset(data, _recorded_normalization(ckpt), val=True, seed=seed)
 
 
 def _summary_line(result: dict[str, Any]) -> str:

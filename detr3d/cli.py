@@ -33,13 +33,13 @@ from detr3d.config import (
     section_from_dict,
     shipped_configs,
 )
-from detr3d.convert import BOX_CONVENTIONS, ConversionError, convert_checkpoint
+from detr3d.convert import BOX_CONVENTIONS, convert_checkpoint_file
 from detr3d.datasets.build import DEFAULT_SYNTHETIC_SCALE, build_dataset
 from detr3d.datasets.export import export_nuscenes
 from detr3d.evaluation.devkit import SUBMISSION_META, run_official_eval, summary_to_result, write_submission
 from detr3d.evaluation.inference import evaluate_model, predict
 from detr3d.evaluation.metric import format_table
-from detr3d.io import write_json
+from detr3d.io import check_output_path, write_json
 from detr3d.training import distributed
 from detr3d.training.checkpoint import CheckpointError, model_from_checkpoint, resolve_device, save_model
 from detr3d.training.run import resume_config, run_training
@@ -162,7 +162,7 @@ def _training_config(args: argparse.Namespace, config_name: str, extra: Sequence
         if args.config:
             raise UsageError("--config: not with --resume (a resumed run keeps its config.json)")
         out = getattr(args, "run.out") or load_config(config_name).run.out
-        return resume_config(out, [*_overrides(args), *extra])
+        return resume_config(check_output_path(out, "--out", folder=True), [*_overrides(args), *extra])
     return load_config(getattr(args, "config", None) or config_name, [*extra, *_overrides(args)])
 
 
@@ -176,6 +176,7 @@ def _print_summary(summary: dict[str, Any], config: Config) -> None:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     config = _training_config(args, "demo")
+    check_output_path(config.run.out, "--out", folder=True)
     _, summary, config = run_training(config, resume=args.resume, quiet=args.quiet)
     _print_summary(summary, config)
     return 0
@@ -186,6 +187,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.val_samples is not None:
         extra.append(f"data.val_samples={args.val_samples}")
     config = load_config("demo", [*extra, *_overrides(args)])
+    check_output_path(config.run.out, "--out", folder=True)
     m, data = config.model, config.data
     print(
         f"demo (detr3d/configs/demo.json): ResNet-{m.depth}, {m.num_queries} + {m.num_proposals} proposal "
@@ -293,6 +295,8 @@ def _print_result(result: dict[str, Any]) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     model, ckpt = _checkpoint_model(args)
+    output = Path(args.output) if args.output else Path(args.checkpoint).parent / f"metrics_{args.split}.json"
+    check_output_path(output, "--output")
     dataset = _eval_dataset(args, ckpt)
     result = evaluate_model(
         model,
@@ -306,7 +310,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     result["checkpoint"] = {"path": str(args.checkpoint), "step": ckpt.get("step")}
     result["dataset"] = {"split": args.split, "num_samples": len(dataset), "image_scale": dataset.image_scale}
     _print_result(result)
-    output = Path(args.output) if args.output else Path(args.checkpoint).parent / f"metrics_{args.split}.json"
     write_json(output, result)
     print(f"metrics written to {output}")
     return 0
@@ -315,6 +318,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_predict(args: argparse.Namespace) -> int:
     if args.max_num > 500:
         raise UsageError("--max-num: nuScenes submissions allow at most 500 boxes per sample")
+    check_output_path(args.output, "--output")
     model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
     results = predict(model, dataset, frame=args.frame, max_num=args.max_num, progress=True)
@@ -328,6 +332,7 @@ def _cmd_predict(args: argparse.Namespace) -> int:
 
 def _cmd_visualize(args: argparse.Namespace) -> int:
     _checked_positive(args, ("bev_range", "dpi", "bev_dpi"))
+    check_output_path(args.out_dir, "--out-dir", folder=True)
     model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
     if not -len(dataset) <= args.index < len(dataset):
@@ -355,7 +360,7 @@ def _cmd_visualize(args: argparse.Namespace) -> int:
 
 def _cmd_prepare_synthetic_nuscenes(args: argparse.Namespace) -> int:
     root = export_nuscenes(
-        args.root,
+        check_output_path(args.root, "--root", folder=True),
         args.version,
         train_scenes=args.train_scenes,
         val_scenes=args.val_scenes,
@@ -370,9 +375,8 @@ def _cmd_prepare_synthetic_nuscenes(args: argparse.Namespace) -> int:
 
 
 def _cmd_nuscenes_eval(args: argparse.Namespace) -> int:
-    out_dir = (
-        Path(args.out_dir) if args.out_dir else Path(args.results).parent / f"nuscenes_eval_{args.split}"
-    )
+    out_dir = args.out_dir or Path(args.results).parent / f"nuscenes_eval_{args.split}"
+    check_output_path(out_dir, "--out-dir", folder=True)
     try:
         summary = run_official_eval(
             args.root, args.version, args.split, args.results, out_dir, verbose=args.verbose
@@ -384,21 +388,15 @@ def _cmd_nuscenes_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_foreign(path: str, unsafe: bool) -> Any:
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{path!r}: no such file")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=not unsafe)
-    except Exception as err:
-        hint = "" if unsafe else " (if you trust the file, retry with --unsafe-load)"
-        raise ConversionError(f"{path!r}: cannot be loaded ({type(err).__name__}: {err}){hint}") from err
-
-
 def _cmd_convert_checkpoint(args: argparse.Namespace) -> int:
     classes = None if args.classes is None else [c.strip() for c in args.classes.split(",")]
-    source = _load_foreign(args.input, args.unsafe_load)
-    state, report = convert_checkpoint(
-        source, box_convention=args.box_convention, class_names=classes, style=args.style
+    check_output_path(args.output, "OUT")
+    state, report = convert_checkpoint_file(
+        args.input,
+        unsafe_load=args.unsafe_load,
+        box_convention=args.box_convention,
+        class_names=classes,
+        style=args.style,
     )
     save_model(
         state,
@@ -544,11 +542,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _run_distributed(args)
         return _COMMANDS[args.command](args)
     except NonFiniteLossError as err:
-        print(f"detr3d: error: {err}", file=sys.stderr)
+        _print_error(err)
         return 3
     except (CheckpointError, ImportError, OSError, ValueError) as err:  # bad input, a missing extra or file
-        print(f"detr3d: error: {err}", file=sys.stderr)
+        _print_error(err)
         return 2
+
+
+def _print_error(err: BaseException) -> None:
+    """``detr3d: error: MESSAGE`` on one line (the errors name the file or argument and what was expected)."""
+    print(f"detr3d: error: {' '.join(str(err).split())}", file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from detr3d.datasets.sample import NORMALIZATIONS as IMAGE_NORMALIZATIONS
-from detr3d.io import write_json
+from detr3d.io import read_json, write_json
 
 __all__ = [
     "CONFIG_NAME",
@@ -446,29 +446,43 @@ def shipped_configs() -> list[str]:
     return sorted(p.name[: -len(".json")] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
+_EXPECTED_CONFIG = "a JSON config (a JSON object with the sections model, data, train, run)"
+
+
 def config_path(name_or_path: str | os.PathLike) -> Path:
     """An existing file path as given, else the shipped config of that name (``demo``, ``demo.json``)."""
     path = Path(name_or_path)
     if path.is_file():
         return path
+    if path.is_dir():
+        raise IsADirectoryError(f"config {str(name_or_path)!r}: is a folder; expected {_EXPECTED_CONFIG}")
     name = path.name[: -len(".json")] if path.name.endswith(".json") else path.name
     if path.parent == Path(".") and name in shipped_configs():
         return Path(str(resources.files("detr3d").joinpath("configs", f"{name}.json")))
     raise FileNotFoundError(
-        f"config {str(name_or_path)!r}: no such file (shipped configs: {', '.join(shipped_configs())})"
+        f"config {str(name_or_path)!r}: no such file; expected a JSON config file or one of the shipped "
+        f"configs ({', '.join(shipped_configs())})"
     )
 
 
 def load_config(name_or_path: str | os.PathLike, overrides: Iterable[str] = ()) -> Config:
-    """The `Config` of a JSON file or shipped name, with ``SECTION.KEY=VALUE`` overrides applied."""
+    """The `Config` of a JSON file or shipped name, with ``SECTION.KEY=VALUE`` overrides applied. A file
+    that is unreadable, not JSON, or invalid on its own is an error naming it; otherwise an error names
+    the overridden key."""
     path = config_path(name_or_path)
-    try:
-        values = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"config {str(path)!r}: not valid JSON ({err})") from err
+    values = read_json(path, "config", _EXPECTED_CONFIG)
     if not isinstance(values, dict):
-        raise ValueError(f"config {str(path)!r}: expected a JSON object")
-    return config_from_dict(apply_overrides(values, overrides))
+        raise ValueError(
+            f"config {str(path)!r}: holds a JSON {type(values).__name__}; expected {_EXPECTED_CONFIG}"
+        )
+    try:
+        return config_from_dict(apply_overrides(values, overrides))
+    except ValueError:
+        try:  # whose fault: the file's (named), or the overrides' (their key is named)
+            config_from_dict(values)
+        except ValueError as err:
+            raise ValueError(f"config {str(path)!r}: {err}") from err
+        raise
 
 
 def save_config(config: Config, path: str | os.PathLike) -> Path:

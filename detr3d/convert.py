@@ -56,6 +56,7 @@ the normalisation the weights expect: "caffe" for caffe-style ResNets, "pytorch"
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -67,6 +68,7 @@ import torch
 from detr3d.classes import CLASSES
 from detr3d.config import ModelConfig
 from detr3d.models.detector import build_model
+from detr3d.training.checkpoint import CHECKPOINT_FORMAT, RefusedCheckpointError, read_torch_file
 
 __all__ = [
     "BOX_CONVENTIONS",
@@ -75,6 +77,8 @@ __all__ = [
     "ConversionReport",
     "convert_box_code_rows",
     "convert_checkpoint",
+    "convert_checkpoint_file",
+    "read_source_checkpoint",
 ]
 
 #: The label order of the published DETR3D configs (``class_names`` in detr3d_res101_gridmask.py).
@@ -415,3 +419,37 @@ def convert_checkpoint(
     _check_against_model(out, report.model_config)
 
     return out, report
+
+
+def read_source_checkpoint(path: str | os.PathLike, *, unsafe_load: bool = False) -> Mapping[str, Any]:
+    """The checkpoint to convert, read with ``weights_only=True`` (`read_torch_file`) unless ``unsafe_load``
+    (which can run code embedded in the file: only for files from a source you trust). Errors name the
+    file: unreadable or refused (`detr3d.training.checkpoint.CheckpointError`), not a dict, or already a
+    detr3d checkpoint (`ConversionError`)."""
+    try:
+        source = read_torch_file(path, weights_only=not unsafe_load)
+    except RefusedCheckpointError as err:
+        raise RefusedCheckpointError(
+            f"{err}; if you trust the file: unsafe_load=True (detr3d convert-checkpoint --unsafe-load)"
+        ) from err
+    label = f"checkpoint {str(path)!r}"
+    if not isinstance(source, Mapping):
+        raise ConversionError(
+            f"{label}: holds a {type(source).__name__}; expected a state dict or an mmcv checkpoint "
+            "{'state_dict': ..., 'meta': ...}"
+        )
+    if source.get("format") == CHECKPOINT_FORMAT:
+        raise ConversionError(f"{label}: already a detr3d checkpoint; use it as it is (--checkpoint)")
+    return source
+
+
+def convert_checkpoint_file(
+    path: str | os.PathLike, *, unsafe_load: bool = False, **options: Any
+) -> tuple[dict[str, torch.Tensor], ConversionReport]:
+    """`convert_checkpoint` (with ``options``) of the file ``path`` (`read_source_checkpoint`); a
+    `ConversionError` names the file."""
+    source = read_source_checkpoint(path, unsafe_load=unsafe_load)
+    try:
+        return convert_checkpoint(source, **options)
+    except ConversionError as err:
+        raise ConversionError(f"checkpoint {str(path)!r}: {err}") from err

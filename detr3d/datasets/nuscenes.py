@@ -105,10 +105,7 @@ def open_nuscenes(root: str | os.PathLike, version: str = "v1.0-mini", verbose: 
     require_devkit()
     path = Path(root).expanduser().resolve()
     if not (path / version / "sample.json").is_file():
-        raise FileNotFoundError(
-            f"root: no nuScenes tables at {str(path / version)!r} (expected {version}/sample.json etc.; "
-            "see docs/nuscenes.md for the folder layout)"
-        )
+        raise FileNotFoundError(_no_tables_message(root, path, version))
     try:
         return _open_cached(str(path), version, bool(verbose))
     except (ValueError, KeyError, TypeError) as err:  # json.JSONDecodeError is a ValueError
@@ -116,6 +113,27 @@ def open_nuscenes(root: str | os.PathLike, version: str = "v1.0-mini", verbose: 
         if broken is None:
             raise
         raise SampleFileError(f"nuScenes table {str(broken[0])!r}: cannot be parsed ({broken[1]})") from err
+
+
+def _no_tables_message(root: str | os.PathLike, path: Path, version: str) -> str:
+    """Why ``path / version`` holds no nuScenes tables, naming the root and what it should hold."""
+    tables = path / version
+    if not path.exists():
+        reason = f"{str(path)!r} does not exist"
+    elif not path.is_dir():
+        reason = f"{str(path)!r} is a file"
+    elif not tables.is_dir():
+        others = sorted(p.parent.name for p in path.glob("*/sample.json"))
+        reason = f"{str(path)!r} has no {version}/ folder" + (
+            f"; it has tables for {', '.join(others)}" if others else ""
+        )
+    else:
+        reason = f"{str(tables)!r} has no sample.json"
+    return (
+        f"root {str(root)!r}: no nuScenes tables at {str(tables)!r} ({reason}); expected the folder "
+        f"holding {version}/ (sample.json, scene.json, ...), samples/ and maps/ (see the nuScenes section "
+        "of README.md)"
+    )
 
 
 def _first_unparsable_table(folder: Path) -> tuple[Path, str] | None:

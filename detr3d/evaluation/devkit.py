@@ -9,6 +9,8 @@
   0.2 m/s of global speed, else the class default; `detr3d.classes.attribute_from_speed`).
 - `write_submission`: ``{"meta": {use_camera: True, ...}, "results": {token: [dict]}}``, every sample token of
   the split present (empty lists added), at most 500 boxes per sample, strict JSON.
+- `read_submission`: a submission file, checked: a clear error naming the file when it is not one (not
+  JSON, e.g. a checkpoint; a JSON of another shape, e.g. a config; boxes without the devkit's keys).
 - `run_official_eval`: ``nuscenes.eval.detection.evaluate.DetectionEval`` with
   ``config_factory("detection_cvpr_2019")`` on a root + version + split (the devkit's eval_set names:
   mini_train, mini_val, train, val, test) and a results file; writes ``metrics_summary.json`` (and
@@ -22,7 +24,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
@@ -35,7 +36,7 @@ from detr3d.boxes import boxes_to_result_dicts
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.nuscenes import open_nuscenes, require_devkit, split_scenes
 from detr3d.geometry import lidar_to_global, upright_global_xy, upright_global_yaw, yaw_to_quaternion
-from detr3d.io import write_json
+from detr3d.io import check_output_path, read_json, write_json
 
 __all__ = [
     "MAX_BOXES_PER_SAMPLE",
@@ -43,6 +44,7 @@ __all__ = [
     "detections_to_results",
     "ground_truth_to_results",
     "official_inputs",
+    "read_submission",
     "run_official_eval",
     "split_sample_tokens",
     "summary_to_result",
@@ -194,6 +196,36 @@ def write_submission(
     return write_json(path, {"meta": meta, "results": results}, indent=None)
 
 
+_EXPECTED_SUBMISSION = (
+    'a nuScenes submission JSON {"meta": {...}, "results": {sample_token: [box, ...]}} (detr3d predict '
+    "writes one)"
+)
+
+
+def read_submission(path: str | os.PathLike) -> dict[str, Any]:
+    """The submission file ``path`` (`write_submission`'s format) as a dict; a ValueError (OSError when it
+    is missing or a folder) naming the file and what was expected when it is not JSON, not of that shape,
+    or a box lacks one of the devkit's keys. Values are left to the devkit."""
+    data = read_json(path, "results", _EXPECTED_SUBMISSION)
+    label = f"results {str(path)!r}"
+    if not isinstance(data, dict) or not isinstance(data.get("results"), dict):
+        keys = f"keys {sorted(data)[:6]}" if isinstance(data, dict) else f"a JSON {type(data).__name__}"
+        raise ValueError(f"{label}: holds {keys}; expected {_EXPECTED_SUBMISSION}")
+    if not isinstance(data.get("meta"), dict):
+        raise ValueError(f'{label}: has no "meta" object; expected {_EXPECTED_SUBMISSION}')
+    for token, boxes in data["results"].items():
+        if not isinstance(boxes, list):
+            raise ValueError(f"{label}: results[{token!r}] is not a list of boxes")
+        for i, box in enumerate(boxes):
+            missing = [k for k in _RESULT_KEYS if k not in box] if isinstance(box, dict) else _RESULT_KEYS
+            if missing:
+                raise ValueError(
+                    f"{label}: results[{token!r}][{i}] lacks {list(missing)}; expected a box object with "
+                    f"the keys {list(_RESULT_KEYS)}"
+                )
+    return data
+
+
 def split_sample_tokens(nusc: Any, split: str | Sequence[str]) -> list[str]:
     """Sample tokens of the split's scenes (scene table order, time order within a scene)."""
     tokens = []
@@ -229,10 +261,9 @@ def run_official_eval(
     from nuscenes.eval.detection.evaluate import DetectionEval
 
     results_path = Path(results_path)
-    if not results_path.is_file():
-        raise FileNotFoundError(f"results_path: no such file {str(results_path)!r}")
+    read_submission(results_path)  # clear errors first: the devkit's loader asserts or raises KeyError
+    out_dir = check_output_path(out_dir, "out_dir", folder=True)
     nusc = open_nuscenes(root, version) if nusc is None else nusc
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def run() -> dict[str, Any]:
@@ -316,8 +347,7 @@ def official_inputs(
     from nuscenes.eval.detection.utils import category_to_detection_name
 
     if not isinstance(predictions, Mapping):
-        with open(predictions, encoding="utf-8") as f:
-            predictions = json.load(f)["results"]
+        predictions = read_submission(predictions)["results"]
     attribute_names = {rec["token"]: rec["name"] for rec in nusc.attribute}
     gt: dict[str, list[dict[str, Any]]] = {}
     pred: dict[str, list[dict[str, Any]]] = {}

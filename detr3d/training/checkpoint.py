@@ -8,24 +8,27 @@ so evaluation and prediction need nothing but the file.
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import IO, Any
 
 import torch
 
 from detr3d.config import ModelConfig, section_from_dict
-from detr3d.io import atomic_write
+from detr3d.io import atomic_write, describe_content
 from detr3d.models.detector import Detr3D, build_model
 
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_NAME",
     "CheckpointError",
+    "RefusedCheckpointError",
     "dataset_info",
     "load_checkpoint",
     "load_model",
-    "resolve_device",
     "model_from_checkpoint",
+    "read_torch_file",
+    "resolve_device",
     "save_checkpoint",
     "save_model",
 ]
@@ -35,7 +38,13 @@ CHECKPOINT_FORMAT = "detr3d-train-v1"
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint file is missing, unreadable or not a detr3d training checkpoint; names the file."""
+    """A checkpoint file is missing, unreadable, refused (it holds pickled objects) or not a detr3d
+    checkpoint; the message names the file."""
+
+
+class RefusedCheckpointError(CheckpointError):
+    """The file holds pickled Python objects besides tensors and plain containers: ``weights_only=True``
+    loading refuses it (before any of them runs)."""
 
 
 def _write_payload(payload: dict[str, Any], f: IO[bytes]) -> None:
@@ -65,20 +74,61 @@ def save_model(
     return save_checkpoint({**payload, **extra}, path)
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """A training checkpoint written by `detr3d.training.train` (``weights_only=True``); `CheckpointError`
-    naming the file when it is missing, unreadable, or not such a checkpoint."""
+def _first_sentence(err: BaseException) -> str:
+    """The useful part of a torch.load error on one line: the weights-only unpickler's own reason when
+    present, else the first sentence (torch's messages run over several lines of advice)."""
+    text = str(err)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    text = " ".join(text.split()).split(". ")[0].rstrip(".")
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def read_torch_file(path: str | os.PathLike, *, weights_only: bool = True) -> Any:
+    """``torch.load(path, map_location="cpu", weights_only=weights_only)``; `CheckpointError` naming the
+    file when it is missing, a folder, empty, not a PyTorch file (e.g. JSON), truncated or corrupt, and, with
+    ``weights_only``, `RefusedCheckpointError` when it holds anything but tensors and plain containers:
+    refused before any of it runs (unpickling other objects can execute arbitrary code)."""
     path = Path(path)
+    label = f"checkpoint {str(path)!r}"
+    if path.is_dir():
+        inside = f" (it holds {CHECKPOINT_NAME}: pass that)" if (path / CHECKPOINT_NAME).is_file() else ""
+        raise CheckpointError(f"{label}: is a folder; expected a checkpoint file (.pth){inside}")
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {str(path)!r}: no such file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, pickle errors, ... all mean "not usable"
+        raise CheckpointError(f"{label}: no such file; expected a checkpoint file (.pth)")
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not head.startswith((b"PK\x03\x04", b"\x80")):  # torch.save's zip archive, or its legacy pickle
         raise CheckpointError(
-            f"checkpoint {str(path)!r}: cannot be read ({type(err).__name__}: {err})"
+            f"{label}: cannot be loaded, it is {describe_content(head)}, not a PyTorch checkpoint "
+            "(expected a .pth file written by torch.save, e.g. by detr3d train or convert-checkpoint)"
+        )
+    try:
+        return torch.load(path, map_location="cpu", weights_only=weights_only)
+    except pickle.UnpicklingError as err:
+        if weights_only:  # torch's weights-only unpickler stopped at something it does not allow
+            raise RefusedCheckpointError(
+                f"{label}: refused, it holds more than tensors and plain containers "
+                f"({_first_sentence(err)}); loading such a file can run arbitrary code"
+            ) from err
+        raise CheckpointError(f"{label}: cannot be read, corrupt? ({_first_sentence(err)})") from err
+    except Exception as err:  # a truncated zip (RuntimeError), a cut pickle (EOFError), ...
+        raise CheckpointError(
+            f"{label}: cannot be read, truncated or corrupt ({_first_sentence(err)})"
         ) from err
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """A detr3d checkpoint (written by `detr3d.training.train` or ``detr3d convert-checkpoint``), read with
+    ``weights_only=True`` (`read_torch_file`); `CheckpointError` naming the file when it is missing,
+    unreadable, refused, or not such a checkpoint."""
+    ckpt = read_torch_file(path)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "model" not in ckpt:
-        raise CheckpointError(f"checkpoint {str(path)!r}: not a detr3d training checkpoint")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r}: not a detr3d checkpoint (expected a dict with format "
+            f"{CHECKPOINT_FORMAT!r} and model); a published DETR3D checkpoint must first be converted with "
+            "detr3d convert-checkpoint"
+        )
     return ckpt
 
 

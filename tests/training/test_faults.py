@@ -1,9 +1,10 @@
-"""Pipeline faults (issue #7): broken dataset files, interrupted checkpoint writes, unsafe checkpoint loads.
+"""Pipeline faults (issue #7): broken dataset files (images, tables) and the --skip-bad-samples flag.
 
-Covered elsewhere, not repeated here: an exception half way through a checkpoint write
-(tests/training/test_training.py::test_checkpoint_write_is_atomic), unreadable / foreign checkpoints naming the file
-(test_load_checkpoint_errors_name_the_file), and a NaN loss stopping training with the last good checkpoint
-kept (test_nan_stops_training_and_keeps_the_last_good_checkpoint).
+Covered elsewhere, not repeated here: checkpoint writes interrupted at every stage (an exception, Ctrl-C or
+SIGKILL during the temp-file write, at the fsync, at os.replace) and checkpoints holding pickled objects
+refused by every loader (tests/training/test_checkpoint_safety.py), unreadable / foreign checkpoints and
+every other bad file given to a command (tests/test_cli_errors.py), and a NaN loss stopping training with
+the last good checkpoint kept (test_nan_stops_training_and_keeps_the_last_good_checkpoint).
 """
 
 from __future__ import annotations
@@ -11,17 +12,12 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import pytest
-import torch
 
 from detr3d.datasets.export import export_nuscenes
 from detr3d.datasets.nuscenes import NuScenesDataset, SampleFileError, open_nuscenes
-from detr3d.training import checkpoint
 
 VERSION = "v1.0-mini"
 SPLIT = "all"
@@ -144,80 +140,6 @@ def test_missing_table_folder_names_the_folder(tmp_path):
     pytest.importorskip("nuscenes")  # without the devkit the error names the missing extra instead
     with pytest.raises(FileNotFoundError, match=re.escape(str((tmp_path / VERSION).resolve()))):
         NuScenesDataset(tmp_path, VERSION, SPLIT)
-
-
-# ---------------------------------------------------------------------------------------------- checkpoints
-_KILLED_WRITER = textwrap.dedent(
-    """
-    import os, signal, sys
-    import torch
-    from detr3d.training import checkpoint
-
-    path = sys.argv[1]
-    checkpoint.save_checkpoint({"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.ones(3)}, "step": 1}, path)
-
-    def killed(payload, f):
-        f.write(b"PK\\x03\\x04" + b"half a checkpoint" * 1000)
-        f.flush()
-        os.kill(os.getpid(), signal.SIGKILL)  # no exception handler, no cleanup: the process just dies
-
-    checkpoint._write_payload = killed
-    checkpoint.save_checkpoint({"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.zeros(3)}, "step": 2}, path)
-    """
-)
-
-
-def test_checkpoint_write_killed_half_way_keeps_the_last_good_checkpoint(tmp_path):
-    """SIGKILL during the write (unlike an exception, nothing can clean up): the previous file stays intact,
-    the partial temp file never replaces it, and the next save and load work despite the leftover."""
-    path = tmp_path / "last.pth"
-    result = subprocess.run(
-        [sys.executable, "-c", _KILLED_WRITER, str(path)], capture_output=True, timeout=120
-    )
-    assert result.returncode == -9, result.stderr.decode()
-    loaded = checkpoint.load_checkpoint(path)
-    assert loaded["step"] == 1 and torch.equal(loaded["model"]["w"], torch.ones(3))
-    leftovers = [p for p in tmp_path.iterdir() if p.name != "last.pth"]
-    assert len(leftovers) == 1 and leftovers[0].name.startswith(".last.pth.tmp-")
-    with pytest.raises(checkpoint.CheckpointError, match=re.escape(leftovers[0].name)):
-        checkpoint.load_checkpoint(leftovers[0])  # the partial file is not a checkpoint
-    checkpoint.save_checkpoint(
-        {"format": checkpoint.CHECKPOINT_FORMAT, "model": {"w": torch.full((3,), 2.0)}, "step": 3}, path
-    )
-    assert checkpoint.load_checkpoint(path)["step"] == 3
-
-
-def test_every_torch_load_is_weights_only():
-    """torch.load unpickles arbitrary code unless weights_only=True: every call in the package must pass it
-    (the convert command's --unsafe-load is the one, opt-in, exception: weights_only=not unsafe)."""
-    package = Path(checkpoint.__file__).resolve().parents[1]
-    calls = []
-    for source in sorted(package.rglob("*.py")):
-        text = source.read_text(encoding="utf-8")
-        for match in re.finditer(r"torch\.load\(", text):
-            depth, end = 0, match.end() - 1
-            for end in range(match.end() - 1, len(text)):
-                depth += {"(": 1, ")": -1}.get(text[end], 0)
-                if depth == 0:
-                    break
-            calls.append((source.relative_to(package), text[match.start() : end + 1]))
-    assert calls, "no torch.load call found: the scan is broken"
-    for where, call in calls:
-        assert re.search(r"weights_only\s*=\s*(True|not unsafe)\b", call), f"{where}: {call}"
-
-
-def test_unsafe_load_is_opt_in(tmp_path):
-    """A checkpoint holding an arbitrary pickled object is refused without --unsafe-load."""
-    from detr3d.cli import _load_foreign
-
-    path = tmp_path / "evil.pth"
-    torch.save({"state_dict": {"w": torch.ones(1)}, "meta": _Pickled()}, path)
-    with pytest.raises(Exception, match="unsafe-load"):
-        _load_foreign(str(path), unsafe=False)
-
-
-class _Pickled:
-    """Any class outside the weights_only allow-list."""
 
 
 def test_skip_bad_samples_is_a_command_line_flag(root):

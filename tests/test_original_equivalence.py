@@ -374,6 +374,11 @@ EXPECTED_INPUT = {
     "vovnet99": ("vovnet", "dd3d", IMG_NORM_VOVNET["mean"], IMG_NORM_VOVNET["std"], True),
 }
 PERM = [CLASSES.index(name) for name in ORIGINAL_CLASSES]  # original label i = project label PERM[i]
+#: Largest relative difference allowed, per network: float64 on both sides, only the order of operations
+#: differs. Measured: at most 1.0e-12 for the ResNets; the VoVNet-99's grows through the decoder layers from
+#: 4e-13 to 8.7e-9. (Rounding the sampled features and weights to float32 gives 8e-8 at the first layer and
+#: 1e-5 (ResNets) to 3e-4 (VoVNet-99) at the last.)
+TOLERANCE = {"r50": 1e-11, "r101_dcn": 1e-11, "vovnet99": 1e-7}
 
 
 def _inputs(
@@ -492,7 +497,7 @@ def test_every_decoder_layer_matches_the_original(both):
         + ", ".join(f"{i}: {c:.1e} / {b:.1e}" for i, c, b in report)
     )
     for layer, rel_cls, rel_box in report:
-        assert rel_cls < 1e-6 and rel_box < 1e-6, f"layer {layer}: cls {rel_cls:.2e}, box {rel_box:.2e}"
+        assert max(rel_cls, rel_box) < TOLERANCE[name], f"layer {layer}: cls {rel_cls:.2e}, box {rel_box:.2e}"
 
 
 def test_decoded_detections_match_the_original(both):
@@ -516,7 +521,7 @@ def test_decoded_detections_match_the_original(both):
         }
         assert set(theirs_pairs) == set(mine_pairs)
         order = torch.tensor([mine_pairs[key] for key in theirs_pairs])
-        torch.testing.assert_close(mine["scores"][order], theirs.scores, rtol=1e-6, atol=1e-9)
+        torch.testing.assert_close(mine["scores"][order], theirs.scores, rtol=TOLERANCE[name], atol=0)
         mine_boxes = mine["boxes"][order]
         theirs_boxes = theirs.bboxes
         # rot_original = -yaw - pi/2 (v0.17), sizes (w, l, h) in the same order
@@ -524,4 +529,4 @@ def test_decoded_detections_match_the_original(both):
         keep = [0, 1, 2, 3, 4, 5, 7, 8]
         worst = max(worst, _rel(mine_boxes[:, keep], theirs_boxes[:, keep]), float(d_rot))
     print(f"\n{name}: decoded top-300 identical (query, label) sets; max box difference {worst:.1e}")
-    assert worst < 1e-6
+    assert worst < TOLERANCE[name]

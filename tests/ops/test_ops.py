@@ -3,7 +3,8 @@
 Forward, mask and gradients are compared with ``detr3d_ops.reference`` (and, for small float64 problems, with
 an independent scalar oracle in ``op_problems.numpy_sampling``) on the nuScenes rig, random rigs, hand-made
 border cases and non-finite inputs, in every feature layout; plus gradcheck, opcheck, torch.compile,
-determinism across thread counts, argument validation and the non-CPU fallback.
+argument validation and the non-CPU fallback. Bitwise determinism across runs and thread counts is
+tests/ops/test_determinism.py.
 
 Run with ``-s`` to see the largest forward/gradient errors against the reference.
 """
@@ -59,7 +60,7 @@ def _record(kind: str, actual: torch.Tensor, expected: torch.Tensor) -> None:
 def one_thread():
     """For tests that call the op thousands of times on tiny problems: with 2 shared, busy cores every
     parallel region can wait a scheduler tick (~15 ms) for the second thread. Parallel paths are covered by
-    the other tests (and their thread-count independence by the determinism test)."""
+    the other tests (and their thread-count independence by tests/ops/test_determinism.py)."""
     old = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -839,26 +840,8 @@ def test_torch_compile_inductor():
 
 
 # ---------------------------------------------------------------------------------------------------------
-# 5. Determinism
+# 5. Determinism: tests/ops/test_determinism.py (bitwise, runs and 1 / 2 / 3 / 5 threads)
 # ---------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("layout", ["nchw", "channels_last"])
-@pytest.mark.parametrize("weights", ["none", "6d"])
-def test_deterministic_across_runs_and_threads(weights, layout):
-    problem = op.rig_problem(scale=0.25, B=2, Q=150, P=2, C=48, weights=weights, G=1, dtype=F32)
-    old = torch.get_num_threads()
-    runs = []
-    try:
-        for threads in (2, 2, 1):
-            torch.set_num_threads(threads)
-            runs.append(evaluate(feature_sampling, problem, layout))
-    finally:
-        torch.set_num_threads(old)
-    assert torch.get_num_threads() == old
-    first = runs[0]
-    for other in runs[1:]:
-        assert torch.equal(first[0], other[0]) and torch.equal(first[1], other[1])
-        for a, b in zip(first[2], other[2], strict=True):
-            assert torch.equal(a, b)
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -260,17 +260,7 @@ def test_passes_not_reaching_the_features_allocate_no_buffer(wanted, monkeypatch
     assert len(calls) == 6 and shared._grads is None and all(f.grad is not None for f in feats)
 
 
-def test_shared_gradients_are_deterministic_across_runs_and_threads():
-    threads = torch.get_num_threads()
-    try:
-        runs = []
-        for n in (1, 2, 2):
-            torch.set_num_threads(n)
-            runs.append(_run_pattern("two-losses", "shared", layers=6, dtype=torch.float32))
-    finally:
-        torch.set_num_threads(threads)
-    for run in runs[1:]:
-        assert all(torch.equal(a, b) for a, b in zip(run, runs[0], strict=True))
+# Bitwise determinism of the shared path across runs and thread counts: tests/ops/test_determinism.py.
 
 
 def test_a_pass_stopped_half_way_leaves_nothing_for_the_next():

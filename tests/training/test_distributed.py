@@ -24,8 +24,12 @@ NUM_SAMPLES = 3  # the first step's two samples have 20 and 19 boxes: a per-rank
 # any DDP job without SyncBatchNorm), so the equivalence is checked with frozen BN and no dropout.
 EXACT = ["--set", 'model.norm="frozen"', "--set", "model.norm_eval=true", "--set", "model.dropout=0.0"]
 STEPS = 3
-# Parameters after STEPS steps are compared by their updates (tests/training_checks.py; measured: <= 2.3%
-# per tensor, 1.4% overall; samples assigned to the wrong rank give ~80%).
+# Parameters after STEPS steps are compared by their updates (tests/training_checks.py), within its default
+# 10% per tensor and 5% overall: measured 6e-5 and 3e-5 (three runs alike); an earlier measurement found 2.3%
+# and 1.4% (rounding noise that Adam amplifies); samples assigned to the wrong rank give ~80%. The first step's
+# Adam moments and the losses carry no such amplification (measured: 1.1e-6 and 1e-7).
+MOMENTS_RTOL = 1e-4
+LOSS_RTOL = 1e-4
 
 
 def _take(stream: SampleStream, count: int) -> list[int]:
@@ -144,7 +148,7 @@ def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
     ddp, single = (torch.load(root / f"{n}_step1.pth", weights_only=True) for n in ("ddp", "single"))
     assert ddp["step"] == single["step"] == 1 and ddp["samples_seen"] == single["samples_seen"] == 2
     assert len(single["optimizer"]["state"]) > 50
-    assert_same_moments(ddp["optimizer"]["state"], single["optimizer"]["state"], 1e-3)
+    assert_same_moments(ddp["optimizer"]["state"], single["optimizer"]["state"], MOMENTS_RTOL)
 
 
 def test_two_ranks_match_one_process_with_the_combined_batch(runs):
@@ -156,7 +160,7 @@ def test_two_ranks_match_one_process_with_the_combined_batch(runs):
     assert_same_training(ddp["model"], single["model"], _initial_state())
     losses = [[r["loss"] for r in read_log(root / n) if r["event"] == "train"] for n in ("ddp", "single")]
     assert len(losses[0]) == STEPS
-    torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=1e-4, atol=0)
+    torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=LOSS_RTOL, atol=0)
 
 
 def test_only_rank_zero_writes_and_prints(runs):

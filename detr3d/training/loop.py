@@ -251,6 +251,9 @@ def train(
                 window_samples, window_s = 0, 0.0
             if fit_schedule_to_budget and session_steps == refit_at:
                 cfg.total_steps = fitted_total_steps(progress.step, session_steps, session_s, time_budget_s)
+                # The scheduler already set the next step's lr on the old length: the next step too
+                # runs on the refitted schedule.
+                restart_schedule_at(optimizer, scheduler, progress.step, cfg)
                 bar.total = cfg.total_steps
                 bar.refresh()
                 refit_at = {10: 25, 25: 50, 50: 100}.get(refit_at, refit_at + 100)

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from detr3d.config import PRECISIONS
 from detr3d.models.dense_head import DenseCriterion
 from detr3d.models.loss import SetCriterion
 from detr3d.training import distributed
@@ -45,6 +46,8 @@ class StepResult:
 def forward(model: nn.Module, batch: Mapping[str, Any], precision: str) -> list[dict[str, torch.Tensor]]:
     """The model's per-layer outputs for a batch; with ``precision="bfloat16"`` under autocast, returned in
     float32 so that matching and losses run in float32."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
     with torch.autocast(batch["images"].device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"):
         outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
     if precision != "float32":

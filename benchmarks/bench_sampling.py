@@ -124,20 +124,36 @@ def floor(p: Problem) -> Callable[[], None]:
     return run
 
 
-def interleaved(fns: dict[str, Callable[[], None]], reps: int, warmup: int) -> dict[str, dict[str, float]]:
-    """Time several functions in alternation; milliseconds (median, min, max) per function."""
+def interleaved(
+    fns: dict[str, Callable[[], None]], reps: int, warmup: int, between: Callable[[], None] | None = None
+) -> dict[str, dict[str, float]]:
+    """Time several functions in alternation; milliseconds (median, min, max) per function. `between` runs
+    untimed before every timed call (e.g. `evict_caches`, for cold-cache timings)."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     samples: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(reps):
         for name, fn in fns.items():
+            if between is not None:
+                between()
             start = time.perf_counter()
             fn()
             samples[name].append((time.perf_counter() - start) * 1e3)
     return {
         name: {"median": statistics.median(v), "min": min(v), "max": max(v)} for name, v in samples.items()
     }
+
+
+_EVICTION_BUFFER: list[torch.Tensor] = []
+
+
+def evict_caches() -> None:
+    """Overwrite 256 MB (several times any last-level cache here) on every thread, as the rest of a model
+    does between two calls of an op: the next call then starts with none of its inputs cached."""
+    if not _EVICTION_BUFFER:
+        _EVICTION_BUFFER.append(torch.empty(64 * 1024 * 1024))
+    _EVICTION_BUFFER[0].fill_(1.0)
 
 
 def copy_bandwidth(reps: int) -> float:
@@ -295,29 +311,34 @@ def main(argv: list[str] | None = None) -> None:
 
     nthreads = max(threads)
     torch.set_num_threads(nthreads)
-    print(f"== bandwidth ({nthreads} threads): forward's useful bytes vs streaming copy")
+    print(
+        f"== bandwidth ({nthreads} threads): forward's useful bytes vs streaming copy; warm = back-to-back"
+        " calls, cold = 256 MB overwritten before each call (as in a model)"
+    )
     bandwidth = copy_bandwidth(reps)
     for layout in layouts:
         cfg = Config(layout=layout)
         p = make_problem(cfg)
-        t = interleaved({"op": forward(detr3d_ops.feature_sampling, p)}, reps, warmup)["op"]
         # Feature values read (4 taps per valid projection and level, C each) plus the output written.
         useful = (p.valid_taps * 4 * cfg.channels + cfg.queries * cfg.channels) * 4
-        achieved = useful / (t["median"] / 1e3) / 1e9
-        print(
-            f"  {layout:14s} {useful / 1e6:6.1f} MB in {t['median']:.2f} ms = {achieved:5.1f} GB/s"
-            f" ({100 * achieved / bandwidth:.0f}% of copy bandwidth {bandwidth:.1f} GB/s)"
-        )
-        record(
-            "bandwidth",
-            cfg,
-            nthreads,
-            {"op": t},
-            p,
-            useful_bytes=useful,
-            achieved_gbs=achieved,
-            copy_gbs=bandwidth,
-        )
+        for cache, between in (("warm", None), ("cold", evict_caches)):
+            t = interleaved({"op": forward(detr3d_ops.feature_sampling, p)}, reps, warmup, between)["op"]
+            achieved = useful / (t["median"] / 1e3) / 1e9
+            print(
+                f"  {layout:14s} {cache} {useful / 1e6:6.1f} MB in {t['median']:.2f} ms = {achieved:5.1f} GB/s"
+                f" ({100 * achieved / bandwidth:.0f}% of copy bandwidth {bandwidth:.1f} GB/s)"
+            )
+            record(
+                "bandwidth",
+                cfg,
+                nthreads,
+                {"op": t},
+                p,
+                cache=cache,
+                useful_bytes=useful,
+                achieved_gbs=achieved,
+                copy_gbs=bandwidth,
+            )
     print()
 
     # One thread: per-tap costs are then not blurred by the thread pool's scheduling on a shared machine.

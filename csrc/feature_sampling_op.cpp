@@ -3,6 +3,7 @@
 // The Python wrapper validates the public arguments with friendlier messages; these checks exist so that a
 // direct torch.ops call can never make the kernels read or write out of bounds.
 #include <Python.h>
+#include <ATen/MemoryOverlap.h>
 #include <torch/library.h>
 
 #include <cmath>
@@ -74,6 +75,11 @@ SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& refer
       r[i] = (*pc_range)[i];
       TORCH_CHECK_VALUE(std::isfinite(r[i]), "pc_range[", i, "]: expected a finite number, got ", r[i]);
     }
+    for (size_t axis = 0; axis < 3; ++axis) {
+      const char name = "xyz"[axis];
+      TORCH_CHECK_VALUE(r[axis] < r[axis + 3], "pc_range: expected ", name, "_min < ", name, "_max (axis ", axis,
+                        "), got ", r[axis], " and ", r[axis + 3]);
+    }
     p.pc_range = r;
   }
   TORCH_CHECK_VALUE(std::isfinite(image_height) && image_height > 0,
@@ -123,6 +129,15 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor, at::Tensor> feature_
   return {g.feats, none(g.reference_points), none(g.lidar2img), none(g.weights)};
 }
 
+// A gradient buffer must not share memory with another buffer (the levels' scatters run in parallel and would
+// race, adding into each other) nor with any input: the kernel reads grad_out while it scatters, and the schema
+// promises that the inputs are not written.
+void check_disjoint(const at::Tensor& buffer, const std::string& name, const at::Tensor& other,
+                    const std::string& other_name) {
+  TORCH_CHECK_VALUE(at::get_overlap_status(buffer, other) == at::MemOverlapStatus::No, name,
+                    ": expected a buffer that shares no memory with ", other_name);
+}
+
 void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::Tensor& grad_out,
                                           const at::TensorList feats, const at::Tensor& reference_points,
                                           const at::Tensor& lidar2img, double image_height, double image_width,
@@ -142,6 +157,12 @@ void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::T
     TORCH_CHECK_VALUE(g.sizes() == f.sizes() && g.strides() == f.strides(), name, ": expected the shape ",
                       f.sizes(), " and strides ", f.strides(), " of feats[", l, "] (dense), got ", g.sizes(),
                       " and ", g.strides());
+    for (int64_t k = 0; k < l; ++k) check_disjoint(g, name, grad_feats[k], "grad_feats[" + std::to_string(k) + "]");
+    for (int64_t k = 0; k < problem.L; ++k) check_disjoint(g, name, feats[k], "feats[" + std::to_string(k) + "]");
+    check_disjoint(g, name, grad_out, "grad_out");
+    check_disjoint(g, name, reference_points, "reference_points");
+    check_disjoint(g, name, lidar2img, "lidar2img");
+    if (weights.has_value()) check_disjoint(g, name, *weights, "weights");
     into.push_back(g);
   }
   GradientRequest request;

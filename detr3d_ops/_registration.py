@@ -46,7 +46,23 @@ def _feature_sampling_backward_fake(grad_out, *inputs):
 
 @torch.library.register_fake("detr3d_ops::feature_sampling_accumulate_grad")
 def _feature_sampling_accumulate_grad_fake(grad_feats, grad_out, *inputs):
-    _check(OpArgs(*inputs))
+    args = OpArgs(*inputs)
+    _check(args)
+    # The buffers decide the dispatch too: a meta buffer next to CPU inputs lands here, not in the C++ checks.
+    if len(grad_feats) != len(args.feats):
+        raise ValueError(
+            f"grad_feats: expected {len(args.feats)} tensors (one per level), got {len(grad_feats)}"
+        )
+    for level, (g, f) in enumerate(zip(grad_feats, args.feats, strict=True)):
+        name = f"grad_feats[{level}]"
+        if g.dtype != f.dtype:
+            raise TypeError(f"{name}: expected dtype {f.dtype} like feats[{level}], got {g.dtype}")
+        if g.device != f.device:
+            raise ValueError(f"{name}: expected device {f.device} like feats[{level}], got {g.device}")
+        if g.shape != f.shape:
+            raise ValueError(
+                f"{name}: expected the shape {tuple(f.shape)} of feats[{level}], got {tuple(g.shape)}"
+            )
 
 
 def _setup_context(ctx, inputs, output):
@@ -91,3 +107,16 @@ def _backward_formula(ctx, grad_out, _grad_mask):
 torch.library.register_autograd(
     "detr3d_ops::feature_sampling", _backward_formula, setup_context=_setup_context
 )
+
+
+def _no_double_backward(ctx, *grads):
+    raise NotImplementedError(
+        "detr3d_ops.feature_sampling: its gradients are not differentiable (double backward through the op, "
+        "e.g. torch.autograd.grad(..., create_graph=True) followed by a backward of those gradients, is not "
+        "supported)"
+    )
+
+
+# Without an autograd kernel, PyTorch's fallback would let a double backward silently skip the op (its
+# contribution would be missing from the second-order gradients): it raises instead.
+torch.library.register_autograd("detr3d_ops::feature_sampling_backward", _no_double_backward)

@@ -15,7 +15,8 @@ every pass fills and hands over a buffer of its own.
     for layer in layers:
         out, mask = feature_sampling(shared, points, lidar2img, image_size, weights=w)
 
-Eager autograd only (the buffer lives outside the graph): under torch.compile pass the tensors themselves.
+Eager, first-order autograd only (the buffer lives outside the graph): under torch.compile, or for a double
+backward, pass the tensors themselves.
 """
 
 from __future__ import annotations
@@ -125,6 +126,12 @@ class _Scatter(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
+        # Grad mode here means create_graph=True: the buffers, filled outside the graph, would have no graph.
+        if torch.is_grad_enabled():
+            raise NotImplementedError(
+                "SharedFeatures: feature gradients with create_graph=True (for a double backward) are not "
+                "supported; pass the feature tensors themselves"
+            )
         points, lidar2img, *rest = ctx.saved_tensors
         weights = rest[0] if ctx.has_weights else None
         args = ctx.scalars.with_tensors(ctx.shared.feats, points, lidar2img, weights)

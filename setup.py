@@ -1,13 +1,21 @@
 """Build of detr3d_ops._C, the fused multi-view feature-sampling operator (CPU, C++20, OpenMP).
 
+The build is portable: on x86-64 the vectorised channel loops are compiled three times, for the baseline ISA,
+AVX2 and AVX-512F (csrc/cpu_isa.h), and the process picks one when it first runs the op.
+
 Build switches (environment variables read by this file when the extension is compiled):
   DETR3D_NATIVE=1    compile for this machine's CPU (-march=native) instead of the portable default.
-  DETR3D_SANITIZE=1  AddressSanitizer + UndefinedBehaviorSanitizer build (run with the ASan runtime preloaded).
+  DETR3D_SANITIZE=1  AddressSanitizer + UndefinedBehaviorSanitizer build, every ISA variant included (run with
+                     the ASan runtime preloaded; .ci/sanitize runs the op tests under each variant).
   DETR3D_DEBUG=1     -O0 -g, for debuggers.
 
-Run-time switch (read by the built kernel when a process first needs it, no rebuild):
+Run-time switches (read by the built kernel when a process first needs them, no rebuild):
   DETR3D_HUGE_PAGES=0  large feature gradients come from PyTorch's allocator instead of the kernel's own
                        mapping with transparent huge pages requested (the default).
+  DETR3D_ISA=default|avx2|avx512f
+                       the ISA variant of the vectorised loops. Unset: the widest this CPU supports (what
+                       production runs). An unknown or unsupported value makes every op call raise ValueError.
+                       detr3d_ops._C.cpu_isa() names the active variant; all give bit-identical results.
 """
 
 import glob

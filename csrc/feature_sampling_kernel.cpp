@@ -22,37 +22,32 @@
 #include <sys/mman.h>
 #endif
 
+#include "cpu_isa.h"
 #include "feature_sampling.h"
 
 namespace detr3d_ops {
 namespace {
 
 // ---------------------------------------------------------------------------------------------------------
-// Vectorised inner loops over channels (runtime-dispatched clones; the build itself stays portable).
+// Vectorised inner loops over channels, compiled once per ISA; cpu_isa.h picks the variant at run time.
 // ---------------------------------------------------------------------------------------------------------
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__SANITIZE_ADDRESS__)
-#define DETR3D_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define DETR3D_CLONES
-#endif
-
 constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
 
-#define DETR3D_DEFINE_CHANNEL_LOOPS(T)                                                                       \
+#define DETR3D_DEFINE_CHANNEL_LOOPS(T, TARGET)                                                               \
   /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3 */                                                \
-  DETR3D_CLONES void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,    \
-                                     const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) { \
+  TARGET void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,           \
+                              const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) {        \
     const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                                      \
     for (int64_t i = 0; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;            \
   }                                                                                                          \
   /* g[c] += go[c] w */                                                                                      \
-  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                 \
+  TARGET void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                        \
     for (int64_t i = 0; i < n; ++i) g[i] += go[i] * w;                                                       \
   }                                                                                                          \
   /* out = sum_c go[c] (sample, d sample / d ix, d sample / d iy) */                                         \
-  DETR3D_CLONES void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,       \
-                              const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, T xw,  \
-                              T xe, T yn, T ys, int64_t n, T* __restrict out) {                              \
+  TARGET void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,              \
+                       const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, T xw,         \
+                       T xe, T yn, T ys, int64_t n, T* __restrict out) {                                     \
     T s[kLanes] = {}, dx[kLanes] = {}, dy[kLanes] = {};                                                      \
     int64_t i = 0;                                                                                           \
     for (; i + kLanes <= n; i += kLanes) {                                                                   \
@@ -80,8 +75,46 @@ constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: s
     out[2] = ry;                                                                                             \
   }
 
-DETR3D_DEFINE_CHANNEL_LOOPS(float)
-DETR3D_DEFINE_CHANNEL_LOOPS(double)
+#define DETR3D_DEFINE_ISA_LOOPS(ISA, TARGET) \
+  namespace ISA {                             \
+  DETR3D_DEFINE_CHANNEL_LOOPS(float, TARGET)  \
+  DETR3D_DEFINE_CHANNEL_LOOPS(double, TARGET) \
+  }
+DETR3D_FOR_EACH_ISA(DETR3D_DEFINE_ISA_LOOPS)
+#undef DETR3D_DEFINE_ISA_LOOPS
+
+// The active variant's loops (fixed at the process's first call), and the calls the kernels make.
+template <typename T>
+struct ChannelLoops {
+  void (*accumulate_taps)(T*, const T*, const T*, const T*, const T*, const T*, int64_t);
+  void (*scatter_tap)(T*, const T*, T, int64_t);
+  void (*tap_dots)(const T*, const T*, const T*, const T*, const T*, T, T, T, T, T, T, T, T, int64_t, T*);
+};
+
+template <typename T>
+const ChannelLoops<T>& channel_loops() {
+#define DETR3D_ISA_LOOPS_ENTRY(ISA, TARGET) ChannelLoops<T>{&ISA::accumulate_taps, &ISA::scatter_tap, &ISA::tap_dots},
+  static constexpr ChannelLoops<T> variants[] = {DETR3D_FOR_EACH_ISA(DETR3D_ISA_LOOPS_ENTRY)};
+#undef DETR3D_ISA_LOOPS_ENTRY
+  static const ChannelLoops<T>& active = variants[static_cast<int>(active_isa())];
+  return active;
+}
+
+template <typename T>
+inline void accumulate_taps(T* acc, const T* t0, const T* t1, const T* t2, const T* t3, const T* w, int64_t n) {
+  channel_loops<T>().accumulate_taps(acc, t0, t1, t2, t3, w, n);
+}
+
+template <typename T>
+inline void scatter_tap(T* g, const T* go, T w, int64_t n) {
+  channel_loops<T>().scatter_tap(g, go, w, n);
+}
+
+template <typename T>
+inline void tap_dots(const T* go, const T* t0, const T* t1, const T* t2, const T* t3, T w0, T w1, T w2, T w3, T xw,
+                     T xe, T yn, T ys, int64_t n, T* out) {
+  channel_loops<T>().tap_dots(go, t0, t1, t2, t3, w0, w1, w2, w3, xw, xe, yn, ys, n, out);
+}
 
 // ---------------------------------------------------------------------------------------------------------
 // Geometry: projection, validity, bilinear taps, attention coefficients, per-camera orderings.
@@ -824,6 +857,7 @@ std::tuple<at::Tensor, at::Tensor> forward_typed(const SamplingProblem& pr) {
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor> sampling_forward(const SamplingProblem& problem) {
+  active_isa();  // an invalid DETR3D_ISA raises here, on every call, before any parallel region
   return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling",
                                     [&] { return forward_typed<scalar_t>(problem); });
 }
@@ -831,6 +865,7 @@ std::tuple<at::Tensor, at::Tensor> sampling_forward(const SamplingProblem& probl
 SamplingGradients sampling_backward(const SamplingProblem& problem, const at::Tensor& grad_out,
                                     const GradientRequest& request,
                                     const std::vector<at::Tensor>* accumulate_into) {
+  active_isa();
   return AT_DISPATCH_FLOATING_TYPES(problem.reference_points.scalar_type(), "feature_sampling_backward", [&] {
     return backward_typed<scalar_t>(problem, grad_out, request, accumulate_into);
   });

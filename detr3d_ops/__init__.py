@@ -7,7 +7,7 @@ hand-written, deterministic backward. `reference.feature_sampling` is the plain 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -15,7 +15,7 @@ from detr3d_ops import (
     _registration,  # noqa: F401  (registers fake kernels and autograd)
     reference,
 )
-from detr3d_ops._validation import autocast_to_float32, normalize
+from detr3d_ops._validation import SamplingArgs, autocast_to_float32, normalize
 from detr3d_ops.shared import SharedFeatures
 
 __all__ = ["SharedFeatures", "feature_sampling", "reference"]
@@ -55,8 +55,26 @@ def feature_sampling(
         levels = autocast_to_float32(levels)
     reference_points, lidar2img, weights = autocast_to_float32([reference_points, lidar2img, weights])
     args = normalize(levels, reference_points, lidar2img, image_size, pc_range, weights, eps)
-    if args.feats[0].device.type != "cpu":
-        return reference._sample(args)
+    return _implementation(args, shared)(args)
+
+
+_Sampler = Callable[[SamplingArgs], tuple[torch.Tensor, torch.Tensor]]
+
+
+def _implementation(args: SamplingArgs, shared: SharedFeatures | None) -> _Sampler:
+    """What samples `args`: the fused op where it has kernels (through `shared`'s one gradient buffer when
+    given), else the reference chain with plain autograd (through `shared`'s own tensors, in `args.feats`)."""
+    if not _has_fused_kernels(args.feats[0].device):
+        return reference._sample
     if shared is not None:
-        return shared.sample(args)
+        return shared.sample
+    return _fused
+
+
+def _has_fused_kernels(device: torch.device) -> bool:
+    """The fused op has CPU kernels only; tensors on any other device (CUDA, ...) take the reference chain."""
+    return device.type == "cpu"
+
+
+def _fused(args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.ops.detr3d_ops.feature_sampling(*args.op_args())

@@ -15,73 +15,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <cstdlib>
-#include <cstring>
 
-#if defined(__linux__)
-#include <sys/mman.h>
-#endif
-
+#include "bilinear_taps.h"
 #include "feature_sampling.h"
 
 namespace detr3d_ops {
 namespace {
-
-// ---------------------------------------------------------------------------------------------------------
-// Vectorised inner loops over channels (runtime-dispatched clones; the build itself stays portable).
-// ---------------------------------------------------------------------------------------------------------
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__SANITIZE_ADDRESS__)
-#define DETR3D_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define DETR3D_CLONES
-#endif
-
-constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
-
-#define DETR3D_DEFINE_CHANNEL_LOOPS(T)                                                                       \
-  /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3 */                                                \
-  DETR3D_CLONES void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,    \
-                                     const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) { \
-    const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                                      \
-    for (int64_t i = 0; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;            \
-  }                                                                                                          \
-  /* g[c] += go[c] w */                                                                                      \
-  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                 \
-    for (int64_t i = 0; i < n; ++i) g[i] += go[i] * w;                                                       \
-  }                                                                                                          \
-  /* out = sum_c go[c] (sample, d sample / d ix, d sample / d iy) */                                         \
-  DETR3D_CLONES void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,       \
-                              const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, T xw,  \
-                              T xe, T yn, T ys, int64_t n, T* __restrict out) {                              \
-    T s[kLanes] = {}, dx[kLanes] = {}, dy[kLanes] = {};                                                      \
-    int64_t i = 0;                                                                                           \
-    for (; i + kLanes <= n; i += kLanes) {                                                                   \
-      for (int64_t j = 0; j < kLanes; ++j) {                                                                 \
-        const T g = go[i + j], v00 = t0[i + j], v01 = t1[i + j], v10 = t2[i + j], v11 = t3[i + j];          \
-        s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                             \
-        dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                  \
-        dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                  \
-      }                                                                                                      \
-    }                                                                                                        \
-    for (int64_t j = 0; i < n; ++i, ++j) {                                                                   \
-      const T g = go[i], v00 = t0[i], v01 = t1[i], v10 = t2[i], v11 = t3[i];                                 \
-      s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                               \
-      dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                    \
-      dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                    \
-    }                                                                                                        \
-    T rs = 0, rx = 0, ry = 0;                                                                                \
-    for (int64_t j = 0; j < kLanes; ++j) {                                                                   \
-      rs += s[j];                                                                                            \
-      rx += dx[j];                                                                                           \
-      ry += dy[j];                                                                                           \
-    }                                                                                                        \
-    out[0] = rs;                                                                                             \
-    out[1] = rx;                                                                                             \
-    out[2] = ry;                                                                                             \
-  }
-
-DETR3D_DEFINE_CHANNEL_LOOPS(float)
-DETR3D_DEFINE_CHANNEL_LOOPS(double)
 
 // ---------------------------------------------------------------------------------------------------------
 // Geometry: projection, validity, bilinear taps, attention coefficients, per-camera orderings.
@@ -97,16 +36,6 @@ struct Entry {  // one valid (b, q, n, p)
   T x, y, z;      // the metric point
   T u, v, depth;  // pixel coordinates and depth of its projection
   T gx, gy;       // grid_sample coordinates in (-1, 1)
-};
-
-template <typename T>
-struct Tap {  // footprint of one entry on one level
-  int64_t e, q;     // the entry and its query
-  int64_t offset;   // element offset of tap (y0, x0) in a plane / map (used only for taps inside)
-  int64_t x0, y0;
-  T xw, xe, yn, ys;  // ix - x0, x0 + 1 - ix, iy - y0, y0 + 1 - iy
-  T w[4];            // weights of taps (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)
-  unsigned inside;   // bit k: tap k lies inside the map
 };
 
 template <typename T>
@@ -143,26 +72,7 @@ Tap<T> make_tap(const Entry<T>& e, int64_t index, const Level& lv) {
   // vectorised CPU kernel rounds it (one fused multiply-add), so that both pick the same taps and weights.
   const T ix = std::fma(e.gx + T(1), static_cast<T>(lv.W) / T(2), T(-0.5));
   const T iy = std::fma(e.gy + T(1), static_cast<T>(lv.H) / T(2), T(-0.5));
-  const T fx = std::floor(ix), fy = std::floor(iy);
-  Tap<T> t;
-  t.e = index;
-  t.q = e.q;
-  t.x0 = static_cast<int64_t>(fx);
-  t.y0 = static_cast<int64_t>(fy);
-  t.xw = ix - fx;
-  t.xe = (fx + T(1)) - ix;
-  t.yn = iy - fy;
-  t.ys = (fy + T(1)) - iy;
-  t.w[0] = t.xe * t.ys;
-  t.w[1] = t.xw * t.ys;
-  t.w[2] = t.xe * t.yn;
-  t.w[3] = t.xw * t.yn;
-  const bool x0_in = t.x0 >= 0 && t.x0 < lv.W, x1_in = t.x0 + 1 >= 0 && t.x0 + 1 < lv.W;
-  const bool y0_in = t.y0 >= 0 && t.y0 < lv.H, y1_in = t.y0 + 1 >= 0 && t.y0 + 1 < lv.H;
-  t.inside = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
-             (y1_in && x1_in ? 8u : 0u);
-  t.offset = t.y0 * lv.sY + t.x0 * lv.sX;
-  return t;
+  return bilinear_tap(ix, iy, index, e.q, lv);
 }
 
 // pc_range's denormalisation of the points, x * span + lo per axis (none without pc_range).
@@ -312,11 +222,7 @@ void order_buckets(const SamplingProblem& pr, Geometry<T>& geo, bool sort_bucket
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
     auto first = geo.taps.begin() + geo.bucket_start[k], last = geo.taps.begin() + geo.bucket_start[k + 1];
-    if (sort_buckets) std::sort(first, last, [](const Tap<T>& a, const Tap<T>& b) {
-      if (a.y0 != b.y0) return a.y0 < b.y0;
-      if (a.x0 != b.x0) return a.x0 < b.x0;
-      return a.e < b.e;
-    });
+    if (sort_buckets) std::sort(first, last, tap_before<T>);
     for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) geo.tap_of[geo.taps[i].e * L + l] = i;
   }
 }
@@ -376,13 +282,6 @@ inline T sample_plane(const T* plane, const Tap<T>& t, const T* w, int64_t sX, i
 // Forward
 // ---------------------------------------------------------------------------------------------------------
 constexpr int64_t kPlaneChunk = 16;  // channels per plane-kernel task
-
-// Below this many multiply-adds an op runs on the calling thread: waking the pool would cost more.
-constexpr int64_t kMinParallelWork = int64_t{1} << 15;
-
-inline int64_t grain_for(int64_t tasks, int64_t work) {
-  return work < kMinParallelWork ? std::max<int64_t>(tasks, 1) : 1;
-}
 
 // Prefetch, into L2, the two cache lines a tap reads in the plane the walk visits next.
 template <typename T>
@@ -448,20 +347,6 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
   });
 }
 
-// Pointers to the four taps' C-vectors of one entry on one level; taps outside point at zeros.
-template <typename T>
-struct TapVectors {
-  const T* t[4];
-};
-
-template <typename T>
-inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Level& lv, const T* zeros) {
-  const int64_t o[4] = {tap.offset, tap.offset + lv.sX, tap.offset + lv.sY, tap.offset + lv.sY + lv.sX};
-  TapVectors<T> v;
-  for (int k = 0; k < 4; ++k) v.t[k] = (tap.inside >> k) & 1u ? map + o[k] : zeros;
-  return v;
-}
-
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
                            T* out) {
@@ -478,12 +363,8 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
           const int64_t k = geo.tap_of[e * L + l];
-          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data());
-          for (int64_t g = 0; g < G; ++g) {
-            const int64_t c0 = g * group;
-            accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0,
-                            geo.tap_weights.data() + (k * G + g) * 4, group);
-          }
+          accumulate_tap(acc, data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data(),
+                         geo.tap_weights.data() + k * G * 4, G, group);
         }
       }
       if (geo.average) {
@@ -508,19 +389,6 @@ int64_t chunk_size(int64_t group) {
     if (group % s == 0) return s;
   }
   return 1;
-}
-
-inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,
-                              int64_t vector) {
-  // Zero an H x W grid of `vector`-long contiguous runs at strides (sY, sX) elements.
-  char* p = static_cast<char*>(base);
-  if (sX == vector && sY == W * vector) {
-    std::memset(p, 0, static_cast<size_t>(H * W * vector * elem));
-    return;
-  }
-  for (int64_t y = 0; y < H; ++y) {
-    for (int64_t x = 0; x < W; ++x) std::memset(p + (y * sY + x * sX) * elem, 0, static_cast<size_t>(vector * elem));
-  }
 }
 
 template <typename T>
@@ -614,12 +482,8 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
           const Tap<T>& t = geo.taps[geo.tap_of[e * L + l]];
-          const TapVectors<T> v = tap_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, t, lv, zeros.data());
-          for (int64_t g = 0; g < G; ++g) {
-            const int64_t c0 = g * group;
-            tap_dots(go + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, t.w[0], t.w[1], t.w[2], t.w[3],
-                     t.xw, t.xe, t.yn, t.ys, group, sums.data() + ((e * L + l) * G + g) * 3);
-          }
+          tap_group_dots(go, data[l] + en.b * lv.sB + en.n * lv.sN, t, lv, zeros.data(), G, group,
+                         sums.data() + (e * L + l) * G * 3);
         }
       }
     }
@@ -640,14 +504,8 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
   const int64_t rows_per_camera = level_start[L];
   std::vector<std::vector<int64_t>> row_first(B * N * L);
   for (int64_t bucket = 0; bucket < B * N * L; ++bucket) {
-    const int64_t H = levels[bucket % L].H;
-    std::vector<int64_t>& first = row_first[bucket];
-    first.resize(H + 2);
-    int64_t k = geo.bucket_start[bucket];
-    for (int64_t j = 0; j < H + 2; ++j) {
-      while (k < geo.bucket_start[bucket + 1] && geo.taps[k].y0 + 1 < j) ++k;
-      first[j] = k;
-    }
+    index_rows(geo.taps.data(), geo.bucket_start[bucket], geo.bucket_start[bucket + 1], levels[bucket % L].H,
+               row_first[bucket]);
   }
   int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
   for (const at::Tensor& f : pr.feats) work += f.numel();
@@ -660,20 +518,11 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
       const Level& lv = levels[l];
       T* grow = grad_feats[l] + b * lv.sB + n * lv.sN + y * lv.sY;
       if (zero_grads) zero_plane_or_map(grow, sizeof(T), 1, lv.W, 0, lv.sX, C);
-      const std::vector<int64_t>& first = row_first[bn * L + l];
-      for (int64_t k = first[y]; k < first[y + 2]; ++k) {
-        const Tap<T>& t = geo.taps[k];
-        const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
-        const T* go = go_bqc + (b * pr.Q + t.q) * C;
-        for (int j = top; j < top + 2; ++j) {
-          if (!((t.inside >> j) & 1u)) continue;
-          T* pix = grow + (t.x0 + (j - top)) * lv.sX;
-          for (int64_t g = 0; g < G; ++g) {
-            const int64_t c0 = g * group;
-            scatter_tap(pix + c0, go + c0, geo.tap_weights[(k * G + g) * 4 + j], group);
-          }
-        }
-      }
+      const auto weight_of = [&](const Tap<T>&, int64_t k, int64_t g, int j) {
+        return geo.tap_weights[(k * G + g) * 4 + j];
+      };
+      scatter_row_taps(grow, lv.sX, y, geo.taps.data(), row_first[bn * L + l], go_bqc + b * pr.Q * C, C, G, group,
+                       weight_of);
     }
   });
 }
@@ -722,42 +571,6 @@ void finish_geometry_gradients(const SamplingProblem& pr, const std::vector<Leve
       for (int j = 0; j < 3; ++j) dp[j] += (m[j] * dhx + m[4 + j] * dhy + m[8 + j] * dhz) * scale.span[j];
     }
   }
-}
-
-// A feature gradient shaped (and strided) like ``f``, uninitialised. Large ones are mapped directly with
-// transparent huge pages requested: the backward's cost is dominated by faulting in these fresh pages (189 MB
-// at the paper's configuration), and 2 MiB pages make the faults 512x rarer (what PyTorch's
-// THP_MEM_ALLOC_ENABLE=1 does for every allocation, here for these tensors only).
-// DETR3D_HUGE_PAGES=0 in the environment turns this off (PyTorch's allocator then serves them).
-bool huge_page_gradients() {
-  static const bool enabled = [] {
-    const char* value = std::getenv("DETR3D_HUGE_PAGES");
-    return value == nullptr || std::strcmp(value, "0") != 0;
-  }();
-  return enabled;
-}
-
-at::Tensor empty_gradient_like(const at::Tensor& f) {
-#if defined(__linux__) && defined(MADV_HUGEPAGE)
-  constexpr size_t kHuge = size_t(2) << 20;
-  if (!huge_page_gradients()) return at::empty_like(f, at::MemoryFormat::Preserve);
-  const at::Tensor layout = at::empty_like(f, f.options().device(at::kMeta), at::MemoryFormat::Preserve);
-  int64_t extent = 1;  // elements spanned by the strides (dense result: numel)
-  for (int64_t d = 0; d < layout.dim(); ++d) extent += (layout.size(d) - 1) * layout.stride(d);
-  const size_t bytes = layout.numel() == 0 ? 0 : size_t(extent) * f.element_size();
-  if (bytes >= 2 * kHuge) {
-    const size_t mapped = bytes + kHuge;  // room to start on a 2 MiB boundary
-    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
-    if (base != MAP_FAILED) {
-      auto* aligned = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(kHuge - 1));
-      madvise(aligned, bytes, MADV_HUGEPAGE);  // advice only: without THP these are ordinary pages
-      return at::from_blob(
-          aligned, layout.sizes(), layout.strides(), [base, mapped](void*) { munmap(base, mapped); },
-          f.options());
-    }
-  }
-#endif
-  return at::empty_like(f, at::MemoryFormat::Preserve);
 }
 
 template <typename T>

@@ -1,0 +1,201 @@
+// Bilinear taps on channels-last maps, shared by the CPU kernels of feature_sampling and
+// deformable_aggregation: a sample's footprint on one map (a "tap": four offsets and weights, grid_sample's
+// zeros padding), the loops that read a tap's four C-vectors per channel group (forward and backward
+// sums), and the deterministic owner-writes feature gradient: one task zeroes one gradient image row and
+// gathers, in a fixed order, every tap that touches it, so no two tasks write the same memory and the bits do
+// not depend on the thread count. Also: the parallel grain and the gradient buffers.
+//
+// A "map" is any struct with fields H, W (size) and sY, sX (element strides of its rows and pixels).
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <vector>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
+#include "channel_loops.h"
+
+namespace detr3d_ops {
+namespace {
+
+template <typename T>
+struct Tap {  // footprint of one entry on one level
+  int64_t e, q;     // the entry and its query
+  int64_t offset;   // element offset of tap (y0, x0) in a plane / map (used only for taps inside)
+  int64_t x0, y0;
+  T xw, xe, yn, ys;  // ix - x0, x0 + 1 - ix, iy - y0, y0 + 1 - iy
+  T w[4];            // weights of taps (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)
+  unsigned inside;   // bit k: tap k lies inside the map
+};
+
+// The footprint of the sample at pixel coordinates (ix, iy) (pixel centres at integers) on map `m`.
+template <typename T, typename Map>
+inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
+  const T fx = std::floor(ix), fy = std::floor(iy);
+  Tap<T> t;
+  t.e = e;
+  t.q = q;
+  t.x0 = static_cast<int64_t>(fx);
+  t.y0 = static_cast<int64_t>(fy);
+  t.xw = ix - fx;
+  t.xe = (fx + T(1)) - ix;
+  t.yn = iy - fy;
+  t.ys = (fy + T(1)) - iy;
+  t.w[0] = t.xe * t.ys;
+  t.w[1] = t.xw * t.ys;
+  t.w[2] = t.xe * t.yn;
+  t.w[3] = t.xw * t.yn;
+  const bool x0_in = t.x0 >= 0 && t.x0 < m.W, x1_in = t.x0 + 1 >= 0 && t.x0 + 1 < m.W;
+  const bool y0_in = t.y0 >= 0 && t.y0 < m.H, y1_in = t.y0 + 1 >= 0 && t.y0 + 1 < m.H;
+  t.inside = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
+             (y1_in && x1_in ? 8u : 0u);
+  t.offset = t.y0 * m.sY + t.x0 * m.sX;
+  return t;
+}
+
+// The order of the taps of one bucket (one map): by row, column, entry. Total, so sorting is deterministic.
+template <typename T>
+inline bool tap_before(const Tap<T>& a, const Tap<T>& b) {
+  if (a.y0 != b.y0) return a.y0 < b.y0;
+  if (a.x0 != b.x0) return a.x0 < b.x0;
+  return a.e < b.e;
+}
+
+// Below this many multiply-adds an op runs on the calling thread: waking the pool would cost more.
+constexpr int64_t kMinParallelWork = int64_t{1} << 15;
+
+inline int64_t grain_for(int64_t tasks, int64_t work) {
+  return work < kMinParallelWork ? std::max<int64_t>(tasks, 1) : 1;
+}
+
+// Pointers to the four taps' C-vectors of one entry on one map; taps outside point at zeros.
+template <typename T>
+struct TapVectors {
+  const T* t[4];
+};
+
+template <typename T, typename Map>
+inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, const T* zeros) {
+  const int64_t o[4] = {tap.offset, tap.offset + m.sX, tap.offset + m.sY, tap.offset + m.sY + m.sX};
+  TapVectors<T> v;
+  for (int k = 0; k < 4; ++k) v.t[k] = (tap.inside >> k) & 1u ? map + o[k] : zeros;
+  return v;
+}
+
+// acc[c] += sum_j tap_weights[g * 4 + j] * map[tap j][c], for channel c in group g = c / group.
+// `zeros` holds at least G * group zeros.
+template <typename T, typename Map>
+inline void accumulate_tap(T* acc, const T* map, const Tap<T>& t, const Map& m, const T* zeros,
+                           const T* tap_weights, int64_t G, int64_t group) {
+  const TapVectors<T> v = tap_vectors(map, t, m, zeros);
+  for (int64_t g = 0; g < G; ++g) {
+    const int64_t c0 = g * group;
+    accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, tap_weights + g * 4, group);
+  }
+}
+
+// Per group g, out[g * 3 + (0, 1, 2)] = sum over the group's channels of go * (sample, d sample / d ix,
+// d sample / d iy) at tap t (the tap's bilinear weights, not multiplied by any attention weight).
+template <typename T, typename Map>
+inline void tap_group_dots(const T* go, const T* map, const Tap<T>& t, const Map& m, const T* zeros, int64_t G,
+                           int64_t group, T* out) {
+  const TapVectors<T> v = tap_vectors(map, t, m, zeros);
+  for (int64_t g = 0; g < G; ++g) {
+    const int64_t c0 = g * group;
+    tap_dots(go + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, t.w[0], t.w[1], t.w[2], t.w[3], t.xw,
+             t.xe, t.yn, t.ys, group, out + g * 3);
+  }
+}
+
+// For taps[begin, end) of one map sorted by tap_before, first[j] (j in [0, H + 2)) is the first tap with
+// y0 + 1 >= j: the taps touching row y are [first[y], first[y + 2]).
+template <typename T>
+inline void index_rows(const Tap<T>* taps, int64_t begin, int64_t end, int64_t H, std::vector<int64_t>& first) {
+  first.resize(H + 2);
+  int64_t k = begin;
+  for (int64_t j = 0; j < H + 2; ++j) {
+    while (k < end && taps[k].y0 + 1 < j) ++k;
+    first[j] = k;
+  }
+}
+
+// Owner-writes scatter of one gradient image row: grad_row (row y of one map, pixels at stride sX, each a
+// C-vector) receives go_rows[t.q * C + c] * weight_of(t, k, g, j) from every inside tap j of taps[k], k in
+// [first[y], first[y + 2]), in that order. The caller owns the row (and has zeroed it).
+template <typename T, typename WeightOf>
+inline void scatter_row_taps(T* grad_row, int64_t sX, int64_t y, const Tap<T>* taps, const std::vector<int64_t>& first,
+                             const T* go_rows, int64_t C, int64_t G, int64_t group, const WeightOf& weight_of) {
+  for (int64_t k = first[y]; k < first[y + 2]; ++k) {
+    const Tap<T>& t = taps[k];
+    const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
+    const T* go = go_rows + t.q * C;
+    for (int j = top; j < top + 2; ++j) {
+      if (!((t.inside >> j) & 1u)) continue;
+      T* pix = grad_row + (t.x0 + (j - top)) * sX;
+      for (int64_t g = 0; g < G; ++g) {
+        const int64_t c0 = g * group;
+        scatter_tap(pix + c0, go + c0, weight_of(t, k, g, j), group);
+      }
+    }
+  }
+}
+
+inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,
+                              int64_t vector) {
+  // Zero an H x W grid of `vector`-long contiguous runs at strides (sY, sX) elements.
+  char* p = static_cast<char*>(base);
+  if (sX == vector && sY == W * vector) {
+    std::memset(p, 0, static_cast<size_t>(H * W * vector * elem));
+    return;
+  }
+  for (int64_t y = 0; y < H; ++y) {
+    for (int64_t x = 0; x < W; ++x) std::memset(p + (y * sY + x * sX) * elem, 0, static_cast<size_t>(vector * elem));
+  }
+}
+
+// A feature gradient shaped (and strided) like ``f``, uninitialised. Large ones are mapped directly with
+// transparent huge pages requested: the backward's cost is dominated by faulting in these fresh pages (189 MB
+// at the paper's configuration), and 2 MiB pages make the faults 512x rarer (what PyTorch's
+// THP_MEM_ALLOC_ENABLE=1 does for every allocation, here for these tensors only).
+// DETR3D_HUGE_PAGES=0 in the environment turns this off (PyTorch's allocator then serves them).
+inline bool huge_page_gradients() {
+  static const bool enabled = [] {
+    const char* value = std::getenv("DETR3D_HUGE_PAGES");
+    return value == nullptr || std::strcmp(value, "0") != 0;
+  }();
+  return enabled;
+}
+
+inline at::Tensor empty_gradient_like(const at::Tensor& f) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  constexpr size_t kHuge = size_t(2) << 20;
+  if (!huge_page_gradients()) return at::empty_like(f, at::MemoryFormat::Preserve);
+  const at::Tensor layout = at::empty_like(f, f.options().device(at::kMeta), at::MemoryFormat::Preserve);
+  int64_t extent = 1;  // elements spanned by the strides (dense result: numel)
+  for (int64_t d = 0; d < layout.dim(); ++d) extent += (layout.size(d) - 1) * layout.stride(d);
+  const size_t bytes = layout.numel() == 0 ? 0 : size_t(extent) * f.element_size();
+  if (bytes >= 2 * kHuge) {
+    const size_t mapped = bytes + kHuge;  // room to start on a 2 MiB boundary
+    void* base = mmap(nullptr, mapped, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (base != MAP_FAILED) {
+      auto* aligned = reinterpret_cast<char*>((reinterpret_cast<uintptr_t>(base) + kHuge - 1) & ~(kHuge - 1));
+      madvise(aligned, bytes, MADV_HUGEPAGE);  // advice only: without THP these are ordinary pages
+      return at::from_blob(
+          aligned, layout.sizes(), layout.strides(), [base, mapped](void*) { munmap(base, mapped); },
+          f.options());
+    }
+  }
+#endif
+  return at::empty_like(f, at::MemoryFormat::Preserve);
+}
+
+}  // namespace
+}  // namespace detr3d_ops

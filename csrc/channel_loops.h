@@ -1,0 +1,68 @@
+// Vectorised inner loops over channels shared by the CPU kernels (feature_sampling_kernel.cpp,
+// deformable_aggregation_kernel.cpp): a tap's four C-vectors accumulated, one C-vector scattered, and the
+// fixed-lane dot products of the backward. Internal linkage: every kernel file gets its own clones.
+#pragma once
+
+#include <cstdint>
+
+namespace detr3d_ops {
+namespace {
+
+// ---------------------------------------------------------------------------------------------------------
+// Vectorised inner loops over channels (runtime-dispatched clones; the build itself stays portable).
+// ---------------------------------------------------------------------------------------------------------
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && !defined(__SANITIZE_ADDRESS__)
+#define DETR3D_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define DETR3D_CLONES
+#endif
+
+constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
+
+#define DETR3D_DEFINE_CHANNEL_LOOPS(T)                                                                       \
+  /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3 */                                                \
+  DETR3D_CLONES void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,    \
+                                     const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) { \
+    const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                                      \
+    for (int64_t i = 0; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;            \
+  }                                                                                                          \
+  /* g[c] += go[c] w */                                                                                      \
+  DETR3D_CLONES void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                 \
+    for (int64_t i = 0; i < n; ++i) g[i] += go[i] * w;                                                       \
+  }                                                                                                          \
+  /* out = sum_c go[c] (sample, d sample / d ix, d sample / d iy) */                                         \
+  DETR3D_CLONES void tap_dots(const T* __restrict go, const T* __restrict t0, const T* __restrict t1,       \
+                              const T* __restrict t2, const T* __restrict t3, T w0, T w1, T w2, T w3, T xw,  \
+                              T xe, T yn, T ys, int64_t n, T* __restrict out) {                              \
+    T s[kLanes] = {}, dx[kLanes] = {}, dy[kLanes] = {};                                                      \
+    int64_t i = 0;                                                                                           \
+    for (; i + kLanes <= n; i += kLanes) {                                                                   \
+      for (int64_t j = 0; j < kLanes; ++j) {                                                                 \
+        const T g = go[i + j], v00 = t0[i + j], v01 = t1[i + j], v10 = t2[i + j], v11 = t3[i + j];          \
+        s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                             \
+        dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                  \
+        dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                  \
+      }                                                                                                      \
+    }                                                                                                        \
+    for (int64_t j = 0; i < n; ++i, ++j) {                                                                   \
+      const T g = go[i], v00 = t0[i], v01 = t1[i], v10 = t2[i], v11 = t3[i];                                 \
+      s[j] += g * (v00 * w0 + v01 * w1 + v10 * w2 + v11 * w3);                                               \
+      dx[j] += g * ((v01 - v00) * ys + (v11 - v10) * yn);                                                    \
+      dy[j] += g * ((v10 - v00) * xe + (v11 - v01) * xw);                                                    \
+    }                                                                                                        \
+    T rs = 0, rx = 0, ry = 0;                                                                                \
+    for (int64_t j = 0; j < kLanes; ++j) {                                                                   \
+      rs += s[j];                                                                                            \
+      rx += dx[j];                                                                                           \
+      ry += dy[j];                                                                                           \
+    }                                                                                                        \
+    out[0] = rs;                                                                                             \
+    out[1] = rx;                                                                                             \
+    out[2] = ry;                                                                                             \
+  }
+
+DETR3D_DEFINE_CHANNEL_LOOPS(float)
+DETR3D_DEFINE_CHANNEL_LOOPS(double)
+
+}  // namespace
+}  // namespace detr3d_ops

@@ -3,6 +3,7 @@
 `feature_sampling` projects 3D reference points into every camera, masks projections behind or outside the
 images, bilinearly samples every FPN level and averages or weight-sums the samples, in one C++ op with a
 hand-written, deterministic backward. `reference.feature_sampling` is the plain grid_sample chain it replaces.
+`deformable_aggregation` is Sparse4D's multi-camera, multi-level aggregation on the same machinery.
 """
 
 from __future__ import annotations
@@ -16,9 +17,23 @@ from detr3d_ops import (
     reference,
 )
 from detr3d_ops._validation import autocast_to_float32, normalize
+from detr3d_ops.deformable_aggregation import (
+    DeformableAggregationFunction,
+    deformable_aggregation,
+    deformable_aggregation_function,
+    feature_maps_format,
+)
 from detr3d_ops.shared import SharedFeatures
 
-__all__ = ["SharedFeatures", "feature_sampling", "reference"]
+__all__ = [
+    "DeformableAggregationFunction",
+    "SharedFeatures",
+    "deformable_aggregation",
+    "deformable_aggregation_function",
+    "feature_maps_format",
+    "feature_sampling",
+    "reference",
+]
 
 
 def feature_sampling(

@@ -262,7 +262,7 @@ def _raw_args(dtype=F64, requires_grad=False, **kw):
 
 def test_gradcheck():
     feat, shapes, starts, loc, w = _raw_args(
-        seed=8, bs=1, cams=2, anchors=3, pts=2, C=4, G=2, requires_grad=True
+        seed=8, bs=1, cams=2, anchors=3, pts=2, C=4, G=2, levels=((4, 6), (2, 3)), requires_grad=True
     )
     assert counts(loc).any() and (~counts(loc)).any()
     assert torch.autograd.gradcheck(
@@ -273,24 +273,16 @@ def test_gradcheck():
     )
 
 
-@pytest.mark.parametrize(
-    "case",
-    [
-        dict(dtype=F64, seed=9, requires_grad=False),
-        dict(dtype=F64, seed=10, requires_grad=True, special=True),
-        dict(dtype=F32, seed=11, requires_grad=True, G=4),
-    ],
-)
+@pytest.mark.parametrize("case", ["f64_int64", "f32_int32"])
 def test_opcheck(case):
-    args = _raw_args(
-        bs=1, cams=2, anchors=3, pts=2, C=4, **{k: v for k, v in case.items() if k != "G"}, G=case.get("G", 2)
-    )
+    """Schema, fake kernel, autograd registration and AOT dispatch (dynamic shapes), with Sparse4D's int64
+    indices and with the int32 ones its Function casts to."""
+    if case == "f64_int64":
+        args = _raw_args(F64, True, seed=10, bs=1, cams=2, anchors=3, pts=2, C=4, special=True)
+    else:
+        feat, shapes, starts, loc, w = _raw_args(F32, True, seed=11, bs=1, cams=2, anchors=3, pts=2, C=4, G=4)
+        args = (feat, shapes.int(), starts.int(), loc, w)
     torch.library.opcheck(RAW.default, args)
-
-
-def test_opcheck_int32_indices():
-    feat, shapes, starts, loc, w = _raw_args(seed=12, bs=1, cams=2, anchors=3, pts=2, C=4, requires_grad=True)
-    torch.library.opcheck(RAW.default, (feat, shapes.int(), starts.int(), loc, w))
 
 
 @pytest.mark.parametrize("dynamic", [False, True])

@@ -56,8 +56,8 @@ def deformable_aggregation(
     align_corners=False and zeros padding at 2 * location - 1), as Sparse4D's CUDA kernel does. Sparse4D's
     pure-PyTorch path differs in two places: it does not test the locations, so those in the half-pixel band
     just outside the image (-0.5 / W < x <= 0, 1 <= x < 1 + 0.5 / W, same for y with H) still read the border
-    pixels; and a NaN location gives NaN there (here, and in the CUDA kernel's strict test, it contributes
-    nothing).
+    pixels; and a NaN location makes the anchor's output NaN (so does the CUDA kernel, whose test
+    `loc <= 0 || loc >= 1` lets NaN through), where here it contributes nothing.
 
     Computes in float32 or float64; float16/bfloat16 inputs are computed in float32 (Sparse4D's `.float()`).
     Gradients reach mc_ms_feat, sampling_location and weights, computed without atomics (bit-identical for

@@ -249,6 +249,21 @@ def test_nan_location_is_nan_in_the_pytorch_path_and_nothing_here():
     assert torch.equal(out, op_run(deformable_aggregation, maps, loc, w_without, grad_out)[0])
 
 
+def test_nan_weights_reach_only_the_groups_of_counting_locations():
+    """As in the CUDA kernel: a NaN weight of a location that counts makes its group's channels NaN; one of a
+    location that does not count is never read (the pure-PyTorch path multiplies it in: NaN)."""
+    maps, loc, w = make_problem(F64, seed=29, anchors=3, pts=1, G=2)
+    loc[:, :, :, :] = 0.5
+    loc[1, 0, 0, 2] = torch.tensor([1.5, 0.5], dtype=F64)  # anchor 0 of batch 1, camera 2: does not count
+    w[0, 0, 0, 1, 2, 1] = float("nan")  # counts: group 1 of batch 0, anchor 0
+    w[1, 0, 0, 2, 0, 0] = float("nan")  # does not count
+    out = deformable_aggregation(*s4d.sparse4d_feature_maps_format(maps), loc, w)
+    nan = torch.isnan(out)
+    assert nan[0, 0, 4:].all() and not nan[0, 0, :4].any()
+    assert nan.sum() == 4
+    assert torch.isnan(s4d.pytorch_path_aggregation(maps, loc, w)[1, 0, :4]).all()
+
+
 # ---------------------------------------------------------------------------------------------------------
 # 3. gradcheck, opcheck, torch.compile
 # ---------------------------------------------------------------------------------------------------------

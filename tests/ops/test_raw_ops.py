@@ -142,8 +142,8 @@ def _replace(level: int, make):
 
 
 def _carved(level: int, source: str, offset: int):
-    """Buffer ``level`` carved from the memory of another tensor (``offset`` elements into it), right shape and
-    strides: it overlaps that tensor."""
+    """Buffer ``level`` (right shape and strides) starting ``offset`` elements before the end of another tensor,
+    so that it overlaps that tensor's last ``offset`` elements."""
 
     def mutate(buffers, args, grad_out):
         tensors = {
@@ -155,8 +155,7 @@ def _carved(level: int, source: str, offset: int):
             "weights": args[6],
         }
         target = tensors[source]
-        # a fresh storage holding the target's values followed by room for the buffer, then the target moved
-        # onto it, so that the buffer overlaps it by a few elements
+        # one storage: the target (its values copied), then the buffer from `offset` elements before its end
         g = buffers[level]
         storage = torch.zeros(target.numel() + g.numel(), dtype=g.dtype)
         moved = storage[: target.numel()].view(target.shape).copy_(target)

@@ -3,10 +3,12 @@
 // The Python wrapper validates the public arguments with friendlier messages; these checks exist so that a
 // direct torch.ops call can never make the kernels read or write out of bounds.
 #include <Python.h>
+#include <ATen/MemoryOverlap.h>
 #include <torch/library.h>
 
 #include <cmath>
 
+#include "cpu_isa.h"
 #include "feature_sampling.h"
 
 namespace detr3d_ops {
@@ -74,6 +76,11 @@ SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& refer
       r[i] = (*pc_range)[i];
       TORCH_CHECK_VALUE(std::isfinite(r[i]), "pc_range[", i, "]: expected a finite number, got ", r[i]);
     }
+    for (size_t axis = 0; axis < 3; ++axis) {
+      const char name = "xyz"[axis];
+      TORCH_CHECK_VALUE(r[axis] < r[axis + 3], "pc_range: expected ", name, "_min < ", name, "_max (axis ", axis,
+                        "), got ", r[axis], " and ", r[axis + 3]);
+    }
     p.pc_range = r;
   }
   TORCH_CHECK_VALUE(std::isfinite(image_height) && image_height > 0,
@@ -123,6 +130,15 @@ std::tuple<std::vector<at::Tensor>, at::Tensor, at::Tensor, at::Tensor> feature_
   return {g.feats, none(g.reference_points), none(g.lidar2img), none(g.weights)};
 }
 
+// A gradient buffer must not share memory with another buffer (the levels' scatters run in parallel and would
+// race, adding into each other) nor with any input: the kernel reads grad_out while it scatters, and the schema
+// promises that the inputs are not written.
+void check_disjoint(const at::Tensor& buffer, const std::string& name, const at::Tensor& other,
+                    const std::string& other_name) {
+  TORCH_CHECK_VALUE(at::get_overlap_status(buffer, other) == at::MemOverlapStatus::No, name,
+                    ": expected a buffer that shares no memory with ", other_name);
+}
+
 void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::Tensor& grad_out,
                                           const at::TensorList feats, const at::Tensor& reference_points,
                                           const at::Tensor& lidar2img, double image_height, double image_width,
@@ -142,6 +158,12 @@ void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::T
     TORCH_CHECK_VALUE(g.sizes() == f.sizes() && g.strides() == f.strides(), name, ": expected the shape ",
                       f.sizes(), " and strides ", f.strides(), " of feats[", l, "] (dense), got ", g.sizes(),
                       " and ", g.strides());
+    for (int64_t k = 0; k < l; ++k) check_disjoint(g, name, grad_feats[k], "grad_feats[" + std::to_string(k) + "]");
+    for (int64_t k = 0; k < problem.L; ++k) check_disjoint(g, name, feats[k], "feats[" + std::to_string(k) + "]");
+    check_disjoint(g, name, grad_out, "grad_out");
+    check_disjoint(g, name, reference_points, "reference_points");
+    check_disjoint(g, name, lidar2img, "lidar2img");
+    if (weights.has_value()) check_disjoint(g, name, *weights, "weights");
     into.push_back(g);
   }
   GradientRequest request;
@@ -174,8 +196,55 @@ TORCH_LIBRARY_IMPL(detr3d_ops, CPU, m) {
 
 }  // namespace detr3d_ops
 
-// A module object for `import detr3d_ops._C`, whose only job is to load the library and register the ops.
+// The module `import detr3d_ops._C` loads (which registers the ops), with functions reporting the ISA variants of
+// the vectorised loops (cpu_isa.h).
+namespace {
+
+PyObject* cpu_isa(PyObject*, PyObject*) {
+  try {
+    return PyUnicode_FromString(detr3d_ops::isa_name(detr3d_ops::active_isa()));
+  } catch (const c10::Error& e) {  // an invalid DETR3D_ISA
+    PyErr_SetString(PyExc_ValueError, e.what_without_backtrace());
+    return nullptr;
+  }
+}
+
+PyObject* resolve_isa(PyObject*, PyObject* name) {
+  const char* text = PyUnicode_AsUTF8(name);
+  if (text == nullptr) return nullptr;
+  try {
+    return PyUnicode_FromString(detr3d_ops::isa_name(detr3d_ops::isa_from_name(text)));
+  } catch (const c10::Error& e) {
+    PyErr_SetString(PyExc_ValueError, e.what_without_backtrace());
+    return nullptr;
+  }
+}
+
+PyObject* supported_isas(PyObject*, PyObject*) {
+  PyObject* names = PyList_New(0);
+  if (names == nullptr) return nullptr;
+  for (const detr3d_ops::Isa isa : detr3d_ops::supported_isas()) {
+    PyObject* name = PyUnicode_FromString(detr3d_ops::isa_name(isa));
+    const bool ok = name != nullptr && PyList_Append(names, name) == 0;
+    Py_XDECREF(name);
+    if (!ok) {
+      Py_DECREF(names);
+      return nullptr;
+    }
+  }
+  return names;
+}
+
+PyMethodDef module_methods[] = {
+    {"cpu_isa", cpu_isa, METH_NOARGS,
+     "The ISA variant the kernels run: DETR3D_ISA when set, else the widest this CPU supports."},
+    {"resolve_isa", resolve_isa, METH_O, "The variant DETR3D_ISA=name selects (ValueError if invalid here)."},
+    {"supported_isas", supported_isas, METH_NOARGS, "The ISA variants this CPU can run, narrowest first."},
+    {nullptr, nullptr, 0, nullptr}};
+
+}  // namespace
+
 extern "C" PyMODINIT_FUNC PyInit__C(void) {
-  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, nullptr};
+  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, module_methods};
   return PyModule_Create(&module_def);
 }

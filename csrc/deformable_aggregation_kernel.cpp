@@ -176,10 +176,11 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
 }
 
 // The owner-writes plan of one batch element's feature gradient (the same for every b). Each image row
-// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. Rows sorted by that interval and
-// merged where they overlap form the tasks ("clusters"); a cluster zeroes its span of dim 1 (plus the uncovered
-// rows after it) and then scatters its image rows in order. Without overlapping maps (feature_maps_format's
-// layout) every cluster is one image row.
+// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. Image rows sorted by that interval
+// and merged where they overlap form the tasks ("clusters"). A cluster zeroes the rows of dim 1 from the end of
+// the previous cluster (or 0) to its own end (the last one: to the end of dim 1, so rows no map covers are
+// zeroed too), then scatters its image rows in order. Without overlapping maps (feature_maps_format's layout)
+// every cluster is one image row.
 struct ImageRow {
   int64_t n, l, y;
 };
@@ -196,7 +197,6 @@ struct ScatterPlan {
 
 ScatterPlan plan_scatter(const AggregationProblem& pr) {
   ScatterPlan plan;
-  std::vector<int64_t> row_begin;
   for (int64_t n = 0; n < pr.N; ++n) {
     for (int64_t l = 0; l < pr.L; ++l) {
       const AggregationMap& m = pr.maps[n * pr.L + l];

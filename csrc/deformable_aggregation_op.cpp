@@ -65,8 +65,8 @@ AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& 
     // start + H * W <= F without overflow: every factor is first bounded by F.
     TORCH_CHECK_VALUE(start >= 0 && start <= p.F && H <= p.F && W <= p.F && H * W <= p.F - start,
                       "scale_start_index[", n, ", ", l, "] = ", start, " with spatial_shape[", n, ", ", l, "] = (",
-                      H, ", ", W, "): the map must lie inside mc_ms_feat's dim 1 of size ", p.F, " (rows [", start,
-                      ", start + H * W))");
+                      H, ", ", W, "): the map's H * W rows from row ", start,
+                      " must lie inside mc_ms_feat's dim 1 (size ", p.F, ")");
     p.maps.push_back({H, W, start});
   }
   TORCH_CHECK_VALUE(sampling_location.dim() == 5 && sampling_location.size(0) == p.B &&

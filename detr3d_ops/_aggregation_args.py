@@ -123,8 +123,8 @@ def map_layout(spatial_shape: torch.Tensor, scale_start_index: torch.Tensor, F: 
                 raise ValueError(f"spatial_shape[{n}, {level}]: expected (H, W) >= 1, got ({H}, {W})")
             if start < 0 or start + H * W > F:
                 raise ValueError(
-                    f"scale_start_index[{n}, {level}] = {start} with spatial_shape[{n}, {level}] = ({H}, {W}): the map "
-                    f"must lie inside mc_ms_feat's dim 1 of size {F} (rows [{start}, start + H * W))"
+                    f"scale_start_index[{n}, {level}] = {start} with spatial_shape[{n}, {level}] = ({H}, {W}): the "
+                    f"map's H * W rows from row {start} must lie inside mc_ms_feat's dim 1 (size {F})"
                 )
             row.append(MapLayout(H, W, start))
         layout.append(row)

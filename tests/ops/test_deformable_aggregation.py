@@ -12,10 +12,8 @@ Run with ``-s`` to see the largest forward/gradient errors against both referenc
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
+import sparse4d_reference as s4d  # tests/ is on sys.path
 import torch
 
 import detr3d_ops
@@ -25,9 +23,6 @@ from detr3d_ops import (
     deformable_aggregation,
     feature_maps_format,
 )
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import sparse4d_reference as s4d  # noqa: E402  (tests/sparse4d_reference.py)
 
 F32, F64 = torch.float32, torch.float64
 RAW = torch.ops.detr3d_ops.deformable_aggregation

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import pytest
+import torch
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -51,3 +53,13 @@ def pytest_sessionstart(session):
         loaded = _loaded_extension()
         if loaded.parent != Path(expected).resolve():
             raise RuntimeError(f"detr3d_ops._C was loaded from {loaded}, expected the build in {expected}")
+
+
+@pytest.fixture
+def one_thread():
+    """Runs the test on one torch thread (restored after): training results are then reproducible and the
+    tests do not oversubscribe the 2 shared cores."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -46,12 +46,7 @@ RANGES["AAE"] = (0, 1)
 NUMBER = r"(\d+\.\d+|nan)"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def _console_script() -> Path:

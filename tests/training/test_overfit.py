@@ -34,12 +34,7 @@ MIN_CAR_AP_2M = 0.80
 SCALE = 0.035
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # deterministic up to the BLAS's last bits, and fastest on 2 shared cores
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def test_overfitting_one_sample_reaches_the_stated_map(tmp_path):

@@ -26,12 +26,7 @@ from detr3d.training.optim import lr_at
 TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

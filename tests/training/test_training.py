@@ -30,12 +30,7 @@ TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32)
 SCALE = 0.04  # 64 x 36 images, padded to 64 x 64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # deterministic and fastest on the shared 2-core machine
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

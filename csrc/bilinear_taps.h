@@ -1,7 +1,7 @@
 // Bilinear taps on channels-last maps, shared by the CPU kernels of feature_sampling and
 // deformable_aggregation: a sample's footprint on one map (a "tap": four offsets and weights, grid_sample's
-// zeros padding), the loops that read a tap's four C-vectors per channel group (forward and backward
-// sums), and the deterministic owner-writes feature gradient: one task zeroes one gradient image row and
+// zeros padding), the loops that read a tap's four C-vectors per channel group (the forward's row sums, with
+// their prefetching, and the backward's sums), and the deterministic owner-writes feature gradient: one task zeroes one gradient image row and
 // gathers, in a fixed order, every tap that touches it, so no two tasks write the same memory and the bits do
 // not depend on the thread count. Also: the parallel grain and the gradient buffers.
 //
@@ -15,6 +15,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <utility>
 #include <vector>
 
 #if defined(__linux__)
@@ -90,15 +91,65 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, 
   return v;
 }
 
-// acc[c] += sum_j tap_weights[g * 4 + j] * map[tap j][c], for channel c in group g = c / group.
-// `zeros` holds at least G * group zeros.
-template <typename T, typename Map>
-inline void accumulate_tap(T* acc, const T* map, const Tap<T>& t, const Map& m, const T* zeros,
-                           const T* tap_weights, int64_t G, int64_t group) {
-  const TapVectors<T> v = tap_vectors(map, t, m, zeros);
-  for (int64_t g = 0; g < G; ++g) {
-    const int64_t c0 = g * group;
-    accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, tap_weights + g * 4, group);
+// The taps of one output row, listed by a kernel for sum_rows: each tap's four C-vectors and, per channel group,
+// its four weights (an attention coefficient times the bilinear weights).
+template <typename T>
+struct RowTaps {
+  std::vector<TapVectors<T>> vectors;
+  std::vector<T> weights;  // G * 4 per tap
+  T divisor = T(1);        // the row's sum is divided by it (the masked average's count of samples)
+
+  void clear() {
+    vectors.clear();
+    weights.clear();
+    divisor = T(1);
+  }
+
+  // Tap t of `map`, weighted coefficient[g] * t.w[j] in group g.
+  template <typename Map>
+  void add(const T* map, const Tap<T>& t, const Map& m, const T* zeros, const T* coefficient, int64_t G) {
+    vectors.push_back(tap_vectors(map, t, m, zeros));
+    const size_t first = weights.size();
+    weights.resize(first + G * 4);
+    T* w = weights.data() + first;
+    for (int64_t g = 0; g < G; ++g) {
+      for (int j = 0; j < 4; ++j) w[g * 4 + j] = coefficient[g] * t.w[j];
+    }
+  }
+};
+
+// out[row] (C channels) for every row in [begin, end): the sum over the row's taps, listed by
+// fill_row(row, taps, zeros), of weight x sample per channel group, divided by taps.divisor. `zeros` holds C
+// zeros, for tap_vectors. While one tap is summed the next one's C-vectors are prefetched (the next row's first
+// tap while a row's last one is): in a model the features are evicted between two calls, and each tap's four
+// runs of memory would otherwise start with a full miss the hardware prefetcher cannot foresee.
+template <typename T, typename FillRow>
+void sum_rows(int64_t begin, int64_t end, int64_t C, int64_t G, T* out, const FillRow& fill_row) {
+  const int64_t group = C / G;
+  const std::vector<T> zeros(C, T(0));
+  const TapVectors<T> nothing{{zeros.data(), zeros.data(), zeros.data(), zeros.data()}};
+  RowTaps<T> current, next;
+  if (begin < end) fill_row(begin, current, zeros.data());
+  for (int64_t row = begin; row < end; ++row) {
+    next.clear();
+    if (row + 1 < end) fill_row(row + 1, next, zeros.data());
+    T* acc = out + row * C;
+    std::fill(acc, acc + C, T(0));
+    const size_t taps = current.vectors.size();
+    for (size_t k = 0; k < taps; ++k) {
+      const TapVectors<T>& v = current.vectors[k];
+      const TapVectors<T>& ahead = k + 1 < taps ? current.vectors[k + 1] : next.vectors.empty() ? nothing : next.vectors[0];
+      const T* w = current.weights.data() + k * G * 4;
+      for (int64_t g = 0; g < G; ++g) {
+        const int64_t c0 = g * group;
+        const T* ahead_g[4] = {ahead.t[0] + c0, ahead.t[1] + c0, ahead.t[2] + c0, ahead.t[3] + c0};
+        accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, w + g * 4, group, ahead_g);
+      }
+    }
+    if (current.divisor != T(1)) {
+      for (int64_t c = 0; c < C; ++c) acc[c] /= current.divisor;
+    }
+    std::swap(current, next);
   }
 }
 

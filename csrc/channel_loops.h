@@ -1,6 +1,7 @@
 // Vectorised inner loops over channels shared by the CPU kernels (feature_sampling_kernel.cpp,
-// deformable_aggregation_kernel.cpp): a tap's four C-vectors accumulated, one C-vector scattered, and the
-// fixed-lane dot products of the backward, one copy per ISA (cpu_isa.h picks one at run time).
+// deformable_aggregation_kernel.cpp): a tap's four C-vectors accumulated (while the next tap's are
+// prefetched), one C-vector scattered, and the fixed-lane dot products of the backward, one copy per ISA
+// (cpu_isa.h picks one at run time).
 // Internal linkage: every kernel file gets its own copies.
 #pragma once
 
@@ -16,12 +17,26 @@ namespace {
 // ---------------------------------------------------------------------------------------------------------
 constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: same bits on every ISA
 
+template <typename T>
+constexpr int64_t kLineElements = 64 / sizeof(T);  // elements per 64-byte cache line
+
 #define DETR3D_DEFINE_CHANNEL_LOOPS(T, TARGET)                                                               \
-  /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3 */                                                \
+  /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3, prefetching ahead[k][0, n) line by line */        \
   TARGET void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,           \
-                              const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n) {        \
+                              const T* __restrict t2, const T* __restrict t3, const T* w, int64_t n,          \
+                              const T* const* ahead) {                                                       \
     const T w0 = w[0], w1 = w[1], w2 = w[2], w3 = w[3];                                                      \
-    for (int64_t i = 0; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;            \
+    int64_t i = 0;                                                                                           \
+    for (; i + kLineElements<T> <= n; i += kLineElements<T>) {                                               \
+      for (int k = 0; k < 4; ++k) __builtin_prefetch(ahead[k] + i, 0, 3);                                    \
+      for (int64_t j = i; j < i + kLineElements<T>; ++j) {                                                   \
+        acc[j] += t0[j] * w0 + t1[j] * w1 + t2[j] * w2 + t3[j] * w3;                                         \
+      }                                                                                                      \
+    }                                                                                                        \
+    if (n > 0) {                                                                                             \
+      for (int k = 0; k < 4; ++k) __builtin_prefetch(ahead[k] + n - 1, 0, 3); /* a last, partial line */   \
+    }                                                                                                        \
+    for (; i < n; ++i) acc[i] += t0[i] * w0 + t1[i] * w1 + t2[i] * w2 + t3[i] * w3;                          \
   }                                                                                                          \
   /* g[c] += go[c] w */                                                                                      \
   TARGET void scatter_tap(T* __restrict g, const T* __restrict go, T w, int64_t n) {                        \
@@ -69,7 +84,7 @@ DETR3D_FOR_EACH_ISA(DETR3D_DEFINE_ISA_LOOPS)
 // The active variant's loops (fixed at the process's first call), and the calls the kernels make.
 template <typename T>
 struct ChannelLoops {
-  void (*accumulate_taps)(T*, const T*, const T*, const T*, const T*, const T*, int64_t);
+  void (*accumulate_taps)(T*, const T*, const T*, const T*, const T*, const T*, int64_t, const T* const*);
   void (*scatter_tap)(T*, const T*, T, int64_t);
   void (*tap_dots)(const T*, const T*, const T*, const T*, const T*, T, T, T, T, T, T, T, T, int64_t, T*);
 };
@@ -84,8 +99,9 @@ const ChannelLoops<T>& channel_loops() {
 }
 
 template <typename T>
-inline void accumulate_taps(T* acc, const T* t0, const T* t1, const T* t2, const T* t3, const T* w, int64_t n) {
-  channel_loops<T>().accumulate_taps(acc, t0, t1, t2, t3, w, n);
+inline void accumulate_taps(T* acc, const T* t0, const T* t1, const T* t2, const T* t3, const T* w, int64_t n,
+                            const T* const* ahead) {
+  channel_loops<T>().accumulate_taps(acc, t0, t1, t2, t3, w, n, ahead);
 }
 
 template <typename T>

@@ -53,31 +53,23 @@ int64_t pass_work(const AggregationProblem& pr) { return pr.B * pr.A * pr.P * pr
 // ---------------------------------------------------------------------------------------------------------
 template <typename T>
 void forward_rows(const AggregationProblem& pr, const std::vector<Map>& maps, T* out) {
-  const int64_t A = pr.A, P = pr.P, N = pr.N, L = pr.L, C = pr.C, G = pr.G, group = pr.C / pr.G;
+  const int64_t A = pr.A, P = pr.P, N = pr.N, L = pr.L, C = pr.C, G = pr.G;
   const T* feats = pr.feats.data_ptr<T>();
   const T* locations = pr.locations.data_ptr<T>();
   const T* weights = pr.weights.data_ptr<T>();
   at::parallel_for(0, pr.B * A, grain_for(pr.B * A, pass_work(pr)), [&](int64_t begin, int64_t end) {
-    const std::vector<T> zeros(C, T(0));
-    std::vector<T> tap_weights(G * 4);
-    for (int64_t row = begin; row < end; ++row) {
+    const auto fill_row = [&](int64_t row, RowTaps<T>& taps, const T* zeros) {
       const T* batch_feats = feats + row / A * pr.F * C;
-      T* acc = out + row * C;
-      std::fill(acc, acc + C, T(0));
       for (int64_t pn = row * P * N; pn < (row + 1) * P * N; ++pn) {  // (b, a, p, n), flat
         const T* loc = locations + pn * 2;
         if (!location_valid(loc)) continue;
         for (int64_t l = 0; l < L; ++l) {
           const Map& m = maps[(pn % N) * L + l];
-          const Tap<T> t = location_tap(loc, pn, 0, m);
-          const T* a = weights + (pn * L + l) * G;
-          for (int64_t g = 0; g < G; ++g) {
-            for (int j = 0; j < 4; ++j) tap_weights[g * 4 + j] = a[g] * t.w[j];
-          }
-          accumulate_tap(acc, batch_feats + m.base, t, m, zeros.data(), tap_weights.data(), G, group);
+          taps.add(batch_feats + m.base, location_tap(loc, pn, 0, m), m, zeros, weights + (pn * L + l) * G, G);
         }
       }
-    }
+    };
+    sum_rows(begin, end, C, G, out, fill_row);
   });
 }
 

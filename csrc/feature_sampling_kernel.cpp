@@ -5,7 +5,8 @@
 //  * planes (any strides, the NCHW fast path): a task owns whole (b, c) feature planes and walks each camera's
 //    entries sorted by image row, so a plane is read (and its gradient zeroed and scattered) while in cache;
 //  * channels-last (C stride 1): a task owns whole output rows (b, q) / gradient image rows and moves
-//    contiguous C-vectors with vectorised loops.
+//    contiguous C-vectors with vectorised loops; the forward projects its rows itself, in the same pass, and
+//    prefetches each tap's vectors while the previous tap is summed (bilinear_taps.h's sum_rows).
 // Every output element has exactly one owning task and every sum runs in a fixed order, so results are
 // bit-identical for any thread count; no atomics. Compiled with -ffp-contract=off so that the arithmetic
 // is the same as the reference chain's (projection, grid_sample's tap weights) operation for operation.
@@ -140,44 +141,77 @@ inline Projection<T> project_point(const T* m, const T* r, const PointScale<T>& 
 }
 
 // A projection counts when everything is finite, it lies in front of the camera (depth > eps) and strictly
-// inside the image.
+// inside the image. (Every term is evaluated, without branches: projections are about 18% valid, at random.)
 template <typename T>
 inline bool projection_valid(const Projection<T>& p, bool matrix_ok, T eps) {
-  return matrix_ok && std::isfinite(p.x) && std::isfinite(p.y) && std::isfinite(p.z) && std::isfinite(p.hx) &&
-         std::isfinite(p.hy) && std::isfinite(p.hz) && p.hz > eps && p.gx > T(-1) && p.gx < T(1) &&
-         p.gy > T(-1) && p.gy < T(1);
+  return matrix_ok & std::isfinite(p.x) & std::isfinite(p.y) & std::isfinite(p.z) & std::isfinite(p.hx) &
+         std::isfinite(p.hy) & std::isfinite(p.hz) & (p.hz > eps) & (p.gx > T(-1)) & (p.gx < T(1)) &
+         (p.gy > T(-1)) & (p.gy < T(1));
 }
+
+// The masked average's divisor of an output row with `count` valid projections: its number of samples.
+template <typename T>
+inline T average_divisor(int64_t count, int64_t L) {
+  return static_cast<T>(std::max<int64_t>(1, count * L));
+}
+
+// Projects the points of output rows (b, q): the problem's points, matrices and scalar parameters, read once.
+template <typename T>
+class Projector {
+ public:
+  explicit Projector(const SamplingProblem& pr)
+      : Q_(pr.Q), N_(pr.N), P_(pr.P), points_(pr.reference_points.data_ptr<T>()),
+        matrices_(pr.lidar2img.data_ptr<T>()), scale_(point_scale<T>(pr)),
+        cam_{static_cast<T>(pr.eps), static_cast<T>(pr.image_width), static_cast<T>(pr.image_height)} {
+    for (int64_t bn = 0; bn < pr.B * pr.N; ++bn) matrix_ok_.push_back(matrix_finite(matrices_ + bn * 16));
+  }
+
+  // Projects the N * P points of row = b * Q + q: writes the row's mask (when given) and appends its valid
+  // projections to `out` as entries, in (n, p) order. Returns their number.
+  int64_t project_row(int64_t row, bool* mask, std::vector<Entry<T>>& out) const {
+    const int64_t b = row / Q_, q = row % Q_;
+    const size_t before = out.size();
+    out.resize(before + N_ * P_);  // room for all; every projection is stored and kept when valid (no branch)
+    Entry<T>* next = out.data() + before;
+    for (int64_t n = 0; n < N_; ++n) {
+      const T* m = matrices_ + (b * N_ + n) * 16;
+      const bool matrix_ok = matrix_ok_[b * N_ + n] != 0;
+      for (int64_t p = 0; p < P_; ++p) {
+        const Projection<T> pj = project_point(m, points_ + (row * P_ + p) * 3, scale_, cam_);
+        const bool ok = projection_valid(pj, matrix_ok, cam_.eps);
+        if (mask != nullptr) mask[(row * N_ + n) * P_ + p] = ok;
+        *next = {b, q, n, p, pj.x, pj.y, pj.z, pj.u, pj.v, pj.depth, pj.gx, pj.gy};
+        next += ok;
+      }
+    }
+    const int64_t count = next - (out.data() + before);
+    out.resize(before + count);
+    return count;
+  }
+
+ private:
+  int64_t Q_, N_, P_;
+  const T* points_;
+  const T* matrices_;
+  PointScale<T> scale_;
+  Camera<T> cam_;
+  std::vector<char> matrix_ok_;  // per (b, n)
+};
 
 // Projects every (b, q, n, p): writes the mask (when given), keeps the valid ones as entries in (b, q, n, p)
 // order and records each output row's entries and masked-average divisor.
 template <typename T>
 void project_entries(const SamplingProblem& pr, bool* mask, Geometry<T>& geo) {
-  const int64_t B = pr.B, Q = pr.Q, N = pr.N, P = pr.P, L = pr.L;
-  const T* points = pr.reference_points.data_ptr<T>();
-  const T* matrices = pr.lidar2img.data_ptr<T>();
-  const PointScale<T> scale = point_scale<T>(pr);
-  const Camera<T> cam{static_cast<T>(pr.eps), static_cast<T>(pr.image_width), static_cast<T>(pr.image_height)};
-  geo.row_start.assign(B * Q + 1, 0);
-  geo.row_denominator.assign(B * Q, T(1));
-  for (int64_t b = 0; b < B; ++b) {
-    for (int64_t q = 0; q < Q; ++q) {
-      const int64_t row = b * Q + q;
-      geo.row_start[row] = static_cast<int64_t>(geo.entries.size());
-      for (int64_t n = 0; n < N; ++n) {
-        const T* m = matrices + (b * N + n) * 16;
-        const bool matrix_ok = matrix_finite(m);
-        for (int64_t p = 0; p < P; ++p) {
-          const Projection<T> pj = project_point(m, points + (row * P + p) * 3, scale, cam);
-          const bool ok = projection_valid(pj, matrix_ok, cam.eps);
-          if (mask != nullptr) mask[(row * N + n) * P + p] = ok;
-          if (ok) geo.entries.push_back({b, q, n, p, pj.x, pj.y, pj.z, pj.u, pj.v, pj.depth, pj.gx, pj.gy});
-        }
-      }
-      const int64_t count = static_cast<int64_t>(geo.entries.size()) - geo.row_start[row];
-      geo.row_denominator[row] = static_cast<T>(std::max<int64_t>(1, count * L));
-    }
+  const int64_t rows = pr.B * pr.Q;
+  const Projector<T> projector(pr);
+  geo.row_start.assign(rows + 1, 0);
+  geo.row_denominator.assign(rows, T(1));
+  for (int64_t row = 0; row < rows; ++row) {
+    geo.row_start[row] = static_cast<int64_t>(geo.entries.size());
+    const int64_t count = projector.project_row(row, mask, geo.entries);
+    geo.row_denominator[row] = average_divisor<T>(count, pr.L);
   }
-  geo.row_start[B * Q] = static_cast<int64_t>(geo.entries.size());
+  geo.row_start[rows] = static_cast<int64_t>(geo.entries.size());
 }
 
 // Every entry's attention weights per (level, group): the caller's weights, or 1 for the masked average.
@@ -214,15 +248,15 @@ void bucket_taps(const SamplingProblem& pr, const std::vector<Level>& levels, Ge
   }
 }
 
-// Sorts each bucket by (y0, x0, entry) when asked, and records where every (entry, level) tap ended up.
+// Sorts each bucket by (y0, x0, entry) and records where every (entry, level) tap ended up.
 template <typename T>
-void order_buckets(const SamplingProblem& pr, Geometry<T>& geo, bool sort_buckets) {
+void order_buckets(const SamplingProblem& pr, Geometry<T>& geo) {
   const int64_t L = pr.L, buckets = pr.B * pr.N * L;
   geo.tap_of.resize(geo.taps.size());
   for (int64_t k = 0; k < buckets; ++k) {
     const int64_t l = k % L;
     auto first = geo.taps.begin() + geo.bucket_start[k], last = geo.taps.begin() + geo.bucket_start[k + 1];
-    if (sort_buckets) std::sort(first, last, tap_before<T>);
+    std::sort(first, last, tap_before<T>);
     for (int64_t i = geo.bucket_start[k]; i < geo.bucket_start[k + 1]; ++i) geo.tap_of[geo.taps[i].e * L + l] = i;
   }
 }
@@ -244,16 +278,16 @@ void weight_taps(const SamplingProblem& pr, Geometry<T>& geo) {
   }
 }
 
-// Everything the kernels need from the geometry, computed once per call; `mask` (B, Q, N, P) when not null.
+// Everything the plane kernels and the backward need from the geometry, computed once per call; `mask`
+// (B, Q, N, P) when not null. (The channels-last forward projects row by row instead.)
 template <typename T>
-Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask,
-                           bool sort_buckets) {
+Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask) {
   Geometry<T> geo;
   geo.average = !pr.weights.has_value();
   project_entries(pr, mask, geo);
   attention_coefficients(pr, geo);
   bucket_taps(pr, levels, geo);
-  order_buckets(pr, geo, sort_buckets);
+  order_buckets(pr, geo);
   weight_taps(pr, geo);
   return geo;
 }
@@ -347,31 +381,32 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
   });
 }
 
+// Channels-last forward in one pass: a task owns output rows (b, q), projects their points (writing their mask)
+// and sums their taps with sum_rows, in (camera, point, level) order.
 template <typename T>
-void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, const Geometry<T>& geo,
-                           T* out) {
-  const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
+void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask, T* out) {
+  const int64_t N = pr.N, P = pr.P, L = pr.L, G = pr.G;
   const std::vector<const T*> data = level_data<T>(pr);
-  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  const T* weights = pr.weights ? pr.weights->data_ptr<T>() : nullptr;
+  const Projector<T> projector(pr);
+  const T one = T(1);  // the masked average's coefficient (G = 1)
+  const int64_t work = pr.B * pr.Q * N * P * L * pr.C;
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
-    const std::vector<T> zeros(C, T(0));
-    for (int64_t row = begin; row < end; ++row) {
-      T* acc = out + row * C;
-      std::fill(acc, acc + C, T(0));
-      for (int64_t e = geo.row_start[row]; e < geo.row_start[row + 1]; ++e) {
-        const Entry<T>& en = geo.entries[e];
+    std::vector<Entry<T>> entries;
+    const auto fill_row = [&](int64_t row, RowTaps<T>& taps, const T* zeros) {
+      entries.clear();
+      const int64_t count = projector.project_row(row, mask, entries);
+      if (weights == nullptr) taps.divisor = average_divisor<T>(count, L);
+      for (const Entry<T>& en : entries) {
+        const T* coefficient = weights == nullptr ? &one : weights + ((row * N + en.n) * P + en.p) * L * G;
         for (int64_t l = 0; l < L; ++l) {
           const Level& lv = levels[l];
-          const int64_t k = geo.tap_of[e * L + l];
-          accumulate_tap(acc, data[l] + en.b * lv.sB + en.n * lv.sN, geo.taps[k], lv, zeros.data(),
-                         geo.tap_weights.data() + k * G * 4, G, group);
+          taps.add(data[l] + en.b * lv.sB + en.n * lv.sN, make_tap(en, 0, lv), lv, zeros,
+                   weights == nullptr ? coefficient : coefficient + l * G, G);
         }
       }
-      if (geo.average) {
-        const T d = geo.row_denominator[row];
-        for (int64_t c = 0; c < C; ++c) acc[c] /= d;
-      }
-    }
+    };
+    sum_rows(begin, end, pr.C, G, out, fill_row);
   });
 }
 
@@ -577,7 +612,7 @@ template <typename T>
 SamplingGradients backward_typed(const SamplingProblem& pr, const at::Tensor& grad_out,
                                  const GradientRequest& req, const std::vector<at::Tensor>* accumulate_into) {
   const std::vector<Level> levels = describe_levels(pr);
-  const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr, /*sort_buckets=*/true);
+  const Geometry<T> geo = build_geometry<T>(pr, levels, nullptr);
   const int64_t E = static_cast<int64_t>(geo.entries.size());
   const bool want_sums = req.reference_points || req.lidar2img || req.weights;
   SamplingGradients out;
@@ -622,13 +657,12 @@ std::tuple<at::Tensor, at::Tensor> forward_typed(const SamplingProblem& pr) {
   const std::vector<Level> levels = describe_levels(pr);
   const auto opts = pr.reference_points.options();
   at::Tensor mask = at::empty({pr.B, pr.Q, pr.N, pr.P}, opts.dtype(at::kBool));
-  // Only the plane walk needs each camera's taps in row order.
-  const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>(), !is_channels_last(pr));
   if (is_channels_last(pr)) {
     at::Tensor out = at::empty({pr.B, pr.Q, pr.C}, opts);
-    forward_channels_last(pr, levels, geo, out.data_ptr<T>());
+    forward_channels_last(pr, levels, mask.data_ptr<bool>(), out.data_ptr<T>());
     return {out, mask};
   }
+  const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>());
   at::Tensor out_bcq = at::empty({pr.B, pr.C, pr.Q}, opts);
   forward_planes(pr, levels, geo, out_bcq.data_ptr<T>());
   return {out_bcq.transpose(1, 2).contiguous(), mask};

@@ -77,8 +77,23 @@ def _finite(value: float) -> bool:
     return -math.inf < value < math.inf
 
 
+def _is_real(value: object) -> bool:
+    # The exact types first: the numbers.Real check is an abstract-class lookup, slow next to a small op call.
+    return (
+        type(value) is float
+        or type(value) is int
+        or (not isinstance(value, bool) and isinstance(value, numbers.Real))
+    )
+
+
+def _is_sequence(value: object) -> bool:
+    return isinstance(value, (list, tuple)) or (
+        not isinstance(value, (str, bytes, torch.Tensor)) and isinstance(value, Sequence)
+    )
+
+
 def _positive_finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+    if not _is_real(value):
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
     value = float(value)
     if not (_finite(value) and value > 0):
@@ -89,7 +104,7 @@ def _positive_finite(name: str, value: object) -> float:
 def _image_size(image_size: object) -> tuple[float, float]:
     if isinstance(image_size, torch.Tensor):
         image_size = image_size.tolist()
-    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, Sequence) or len(image_size) != 2:
+    if not _is_sequence(image_size) or len(image_size) != 2:
         raise ValueError(f"image_size: expected (H_img, W_img), two positive numbers, got {image_size!r}")
     return _positive_finite("image_size[0] (H_img)", image_size[0]), _positive_finite(
         "image_size[1] (W_img)", image_size[1]
@@ -101,13 +116,13 @@ def _pc_range(pc_range: object) -> tuple[float, ...] | None:
         return None
     if isinstance(pc_range, torch.Tensor):
         pc_range = pc_range.tolist()
-    if isinstance(pc_range, (str, bytes)) or not isinstance(pc_range, Sequence) or len(pc_range) != 6:
+    if not _is_sequence(pc_range) or len(pc_range) != 6:
         raise ValueError(
             f"pc_range: expected None or 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max), got {pc_range!r}"
         )
     values = []
     for i, v in enumerate(pc_range):
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not _finite(float(v)):
+        if not _is_real(v) or not _finite(float(v)):
             raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
         values.append(float(v))
     for axis, name in enumerate("xyz"):
@@ -133,7 +148,7 @@ def check_tensors(
     weights: torch.Tensor | None,
 ) -> None:
     """Check the canonical-form tensors: points (B, Q, P, 3), weights (B, Q, N, P, L, G) or None."""
-    if isinstance(feats, torch.Tensor) or not isinstance(feats, Sequence):
+    if not _is_sequence(feats):
         raise TypeError(
             f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
         )
@@ -149,18 +164,17 @@ def check_tensors(
     for level, feat in enumerate(feats):
         name = f"feats[{level}]"
         feat = _tensor(name, feat)
-        if feat.dim() != 5:
-            raise ValueError(f"{name}: expected a 5-D tensor (B, N, C, H, W), got shape {tuple(feat.shape)}")
+        shape = tuple(feat.shape)
+        if len(shape) != 5:
+            raise ValueError(f"{name}: expected a 5-D tensor (B, N, C, H, W), got shape {shape}")
         if feat.dtype != dtype:
             raise TypeError(f"{name}: expected dtype {dtype} like feats[0], got {feat.dtype}")
-        if feat.device != device:
+        if level > 0 and feat.device != device:
             raise ValueError(f"{name}: expected device {device} like feats[0], got {feat.device}")
-        if tuple(feat.shape[:3]) != (B, N, C):
-            raise ValueError(
-                f"{name}: expected (B, N, C) = {(B, N, C)} like feats[0], got {tuple(feat.shape[:3])}"
-            )
-        if feat.shape[3] < 1 or feat.shape[4] < 1:
-            raise ValueError(f"{name}: expected H and W >= 1, got shape {tuple(feat.shape)}")
+        if shape[:3] != (B, N, C):
+            raise ValueError(f"{name}: expected (B, N, C) = {(B, N, C)} like feats[0], got {shape[:3]}")
+        if shape[3] < 1 or shape[4] < 1:
+            raise ValueError(f"{name}: expected H and W >= 1, got shape {shape}")
 
     def same(name: str, t: torch.Tensor) -> None:
         if t.dtype != dtype:
@@ -202,7 +216,7 @@ def normalize(
     eps: float,
 ) -> SamplingArgs:
     """Validate the public arguments and bring them into the op's canonical form."""
-    if isinstance(feats, torch.Tensor) or not isinstance(feats, Sequence):
+    if not _is_sequence(feats):
         raise TypeError(
             f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
         )

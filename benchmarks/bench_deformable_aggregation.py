@@ -30,7 +30,7 @@ from detr3d.datasets.rig import camera_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from bench_sampling import copy_bandwidth, interleaved  # noqa: E402
+from bench_sampling import BANDWIDTH_REPS, copy_bandwidth, forward_bandwidth, interleaved  # noqa: E402
 from sparse4d_reference import pytorch_path_aggregation  # noqa: E402
 
 IMAGE_WH = (704, 256)
@@ -194,6 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", help="write the results to this file")
     args = parser.parse_args(argv)
     reps, warmup = (2, 1) if args.quick else (5, 1)
+    bandwidth_reps = reps if args.quick else BANDWIDTH_REPS // 2  # a forward here takes ~20-40 ms
     threads = [max(args.threads)] if args.quick else args.threads
     p = make_problem()
     layers = [make_problem(seed=seed) for seed in range(1, 7)]  # other boxes, same features
@@ -227,16 +228,17 @@ def main(argv: list[str] | None = None) -> None:
             ratio = f"{t['chain']['median'] / t['op']['median']:9.1f}x" if "chain" in t else ""
             print(f"{case:40s} {fmt(t['op']):>20s} {chain:>20s} {ratio:>10s}")
             rows.append({"case": case, "threads": nthreads, "copy_gbs": bandwidth, "timings_ms": t})
-            if case == "forward":
-                # Feature bytes the forward must read (4 taps of C values per counting location and level)
-                # plus the output it writes, per second, against the streaming copy.
-                channels = p.formatted[0].shape[2]
-                useful = (p.counting * len(LEVEL_SIZES) * 4 + p.locations.shape[1]) * channels * 4
-                achieved = useful / (t["op"]["median"] / 1e3) / 1e9
-                print(
-                    f"  op forward: {useful / 1e6:.0f} MB useful in {t['op']['median']:.1f} ms = {achieved:.1f} GB/s"
-                )
-                rows[-1]["achieved_gbs"] = achieved
+        # Feature bytes the forward must read (4 taps of C values per counting location and level) plus the
+        # output it writes, per second, against the streaming copy: warm and cold (as in a model).
+        channels = p.formatted[0].shape[2]
+        useful = (p.counting * len(LEVEL_SIZES) * 4 + p.locations.shape[1]) * channels * 4
+        print(f"  op forward bandwidth ({bandwidth_reps} repetitions):")
+        forward = cases(p)["forward"]["op"]
+        measured = forward_bandwidth(forward, useful, bandwidth_reps, warmup, bandwidth, "forward")
+        rows.append(
+            {"case": "forward bandwidth", "threads": nthreads, "copy_gbs": bandwidth, "useful_bytes": useful}
+            | {cache: m for cache, m in measured.items()}
+        )
         t = interleaved(six_layers(p, layers), reps, warmup)
         for case, m in t.items():
             print(f"  op: {case:36s} {m['median']:8.2f} [{m['min']:.1f}-{m['max']:.1f}]")

@@ -168,6 +168,28 @@ def copy_bandwidth(reps: int) -> float:
     return 2 * src.numel() * src.element_size() / statistics.median(times[1:]) / 1e9
 
 
+#: Repetitions of the warm / cold bandwidth timings (full runs): a cold call's time varies more than a warm
+#: one's, so the median needs more samples than the side-by-side tables.
+BANDWIDTH_REPS = 40
+
+
+def forward_bandwidth(
+    fn: Callable[[], None], useful_bytes: int, reps: int, warmup: int, copy_gbs: float, label: str
+) -> dict[str, dict[str, object]]:
+    """Time a forward warm (back-to-back calls) and cold (256 MB overwritten before each call, as the rest of a
+    model does) and print each as useful bytes per second against the streaming copy of the same run."""
+    out: dict[str, dict[str, object]] = {}
+    for cache, between in (("warm", None), ("cold", evict_caches)):
+        t = interleaved({"op": fn}, reps, warmup, between)["op"]
+        achieved = useful_bytes / (t["median"] / 1e3) / 1e9
+        print(
+            f"  {label:14s} {cache} {useful_bytes / 1e6:6.1f} MB in {t['median']:6.2f} ms = {achieved:5.1f} GB/s"
+            f" ({100 * achieved / copy_gbs:.0f}% of copy bandwidth {copy_gbs:.1f} GB/s)"
+        )
+        out[cache] = {"timings_ms": t, "achieved_gbs": achieved}
+    return out
+
+
 def _memory_probe(which: str, cfg_json: str) -> None:
     """Child-process body of `peak_memory`: one forward+backward, peak RSS growth over the inputs (MB)."""
 
@@ -315,28 +337,24 @@ def main(argv: list[str] | None = None) -> None:
         f"== bandwidth ({nthreads} threads): forward's useful bytes vs streaming copy; warm = back-to-back"
         " calls, cold = 256 MB overwritten before each call (as in a model)"
     )
-    bandwidth = copy_bandwidth(reps)
+    bandwidth_reps = reps if args.quick else BANDWIDTH_REPS
+    bandwidth = copy_bandwidth(bandwidth_reps)
     for layout in layouts:
         cfg = Config(layout=layout)
         p = make_problem(cfg)
         # Feature values read (4 taps per valid projection and level, C each) plus the output written.
         useful = (p.valid_taps * 4 * cfg.channels + cfg.queries * cfg.channels) * 4
-        for cache, between in (("warm", None), ("cold", evict_caches)):
-            t = interleaved({"op": forward(detr3d_ops.feature_sampling, p)}, reps, warmup, between)["op"]
-            achieved = useful / (t["median"] / 1e3) / 1e9
-            print(
-                f"  {layout:14s} {cache} {useful / 1e6:6.1f} MB in {t['median']:.2f} ms = {achieved:5.1f} GB/s"
-                f" ({100 * achieved / bandwidth:.0f}% of copy bandwidth {bandwidth:.1f} GB/s)"
-            )
+        fn = forward(detr3d_ops.feature_sampling, p)
+        for cache, m in forward_bandwidth(fn, useful, bandwidth_reps, warmup, bandwidth, layout).items():
             record(
                 "bandwidth",
                 cfg,
                 nthreads,
-                {"op": t},
+                {"op": m["timings_ms"]},
                 p,
                 cache=cache,
                 useful_bytes=useful,
-                achieved_gbs=achieved,
+                achieved_gbs=m["achieved_gbs"],
                 copy_gbs=bandwidth,
             )
     print()

@@ -37,10 +37,20 @@ struct Tap {  // footprint of one entry on one level
   unsigned inside;   // bit k: tap k lies inside the map
 };
 
+// std::floor(v) for |v| < 2^62, every value the callers pass (their coordinates lie within (-1, W) and (-1, H)):
+// a truncation, corrected for negative non-integers. The baseline x86-64 build has no rounding instruction,
+// and std::floor's portable sequence was the costliest step of listing the forward's taps.
+template <typename T>
+inline T floor_of(T v) {
+  const T t = static_cast<T>(static_cast<int64_t>(v));
+  if (t > v) return t - T(1);
+  return t == v ? v : t;  // v itself when it is an integer (keeps -0.0)
+}
+
 // The footprint of the sample at pixel coordinates (ix, iy) (pixel centres at integers) on map `m`.
 template <typename T, typename Map>
 inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
-  const T fx = std::floor(ix), fy = std::floor(iy);
+  const T fx = floor_of(ix), fy = floor_of(iy);
   Tap<T> t;
   t.e = e;
   t.q = q;
@@ -91,21 +101,23 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, 
   return v;
 }
 
-// The taps of one output row, listed by a kernel for sum_rows: each tap's four C-vectors and, per channel group,
-// its four weights (an attention coefficient times the bilinear weights).
+// The taps of a block of consecutive output rows, listed by a kernel for sum_rows: each tap's four C-vectors
+// and, per channel group, its four weights (an attention coefficient times the bilinear weights).
 template <typename T>
-struct RowTaps {
+struct RowBlock {
   std::vector<TapVectors<T>> vectors;
-  std::vector<T> weights;  // G * 4 per tap
-  T divisor = T(1);        // the row's sum is divided by it (the masked average's count of samples)
+  std::vector<T> weights;        // G * 4 per tap
+  std::vector<size_t> row_end;   // per row: one past its last tap
+  std::vector<T> divisors;       // per row: its sum is divided by it (the masked average's count of samples)
 
   void clear() {
     vectors.clear();
     weights.clear();
-    divisor = T(1);
+    row_end.clear();
+    divisors.clear();
   }
 
-  // Tap t of `map`, weighted coefficient[g] * t.w[j] in group g.
+  // Tap t of `map` in the current row, weighted coefficient[g] * t.w[j] in group g.
   template <typename Map>
   void add(const T* map, const Tap<T>& t, const Map& m, const T* zeros, const T* coefficient, int64_t G) {
     vectors.push_back(tap_vectors(map, t, m, zeros));
@@ -116,38 +128,56 @@ struct RowTaps {
       for (int j = 0; j < 4; ++j) w[g * 4 + j] = coefficient[g] * t.w[j];
     }
   }
+
+  // Closes the current row.
+  void end_row(T divisor) {
+    row_end.push_back(vectors.size());
+    divisors.push_back(divisor);
+  }
 };
 
-// out[row] (C channels) for every row in [begin, end): the sum over the row's taps, listed by
-// fill_row(row, taps, zeros), of weight x sample per channel group, divided by taps.divisor. `zeros` holds C
-// zeros, for tap_vectors. While one tap is summed the next one's C-vectors are prefetched (the next row's first
-// tap while a row's last one is): in a model the features are evicted between two calls, and each tap's four
+// Rows listed per call of a kernel's fill_block: enough to amortise its per-block work (the DETR3D forward
+// projects a block's points in vectorised loops), few enough that a block's taps stay in cache.
+constexpr int64_t kRowsPerBlock = 32;
+
+// out[row] (C channels) for every row in [begin, end): the sum over the row's taps of weight x sample per
+// channel group, divided by the row's divisor. fill_block(b0, b1, block, zeros) lists the taps of rows
+// [b0, b1) (calling block.end_row once per row); `zeros` holds C zeros, for tap_vectors. While one tap is
+// summed the next one's C-vectors are prefetched (the next block is listed before a block is summed, so
+// this runs across blocks too): in a model the features are evicted between two calls, and each tap's four
 // runs of memory would otherwise start with a full miss the hardware prefetcher cannot foresee.
-template <typename T, typename FillRow>
-void sum_rows(int64_t begin, int64_t end, int64_t C, int64_t G, T* out, const FillRow& fill_row) {
+template <typename T, typename FillBlock>
+void sum_rows(int64_t begin, int64_t end, int64_t C, int64_t G, T* out, const FillBlock& fill_block) {
   const int64_t group = C / G;
   const std::vector<T> zeros(C, T(0));
   const TapVectors<T> nothing{{zeros.data(), zeros.data(), zeros.data(), zeros.data()}};
-  RowTaps<T> current, next;
-  if (begin < end) fill_row(begin, current, zeros.data());
-  for (int64_t row = begin; row < end; ++row) {
+  RowBlock<T> current, next;
+  if (begin < end) fill_block(begin, std::min(end, begin + kRowsPerBlock), current, zeros.data());
+  for (int64_t b0 = begin; b0 < end; b0 += kRowsPerBlock) {
+    const int64_t b1 = std::min(end, b0 + kRowsPerBlock);
     next.clear();
-    if (row + 1 < end) fill_row(row + 1, next, zeros.data());
-    T* acc = out + row * C;
-    std::fill(acc, acc + C, T(0));
+    if (b1 < end) fill_block(b1, std::min(end, b1 + kRowsPerBlock), next, zeros.data());
     const size_t taps = current.vectors.size();
-    for (size_t k = 0; k < taps; ++k) {
-      const TapVectors<T>& v = current.vectors[k];
-      const TapVectors<T>& ahead = k + 1 < taps ? current.vectors[k + 1] : next.vectors.empty() ? nothing : next.vectors[0];
-      const T* w = current.weights.data() + k * G * 4;
-      for (int64_t g = 0; g < G; ++g) {
-        const int64_t c0 = g * group;
-        const T* ahead_g[4] = {ahead.t[0] + c0, ahead.t[1] + c0, ahead.t[2] + c0, ahead.t[3] + c0};
-        accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, w + g * 4, group, ahead_g);
+    size_t k = 0;
+    for (int64_t row = b0; row < b1; ++row) {
+      T* acc = out + row * C;
+      std::fill(acc, acc + C, T(0));
+      for (; k < current.row_end[row - b0]; ++k) {
+        const TapVectors<T>& v = current.vectors[k];
+        const TapVectors<T>& ahead =
+            k + 1 < taps ? current.vectors[k + 1] : next.vectors.empty() ? nothing : next.vectors[0];
+        const T* w = current.weights.data() + k * G * 4;
+        for (int64_t g = 0; g < G; ++g) {
+          const int64_t c0 = g * group;
+          const T* ahead_g[4] = {ahead.t[0] + c0, ahead.t[1] + c0, ahead.t[2] + c0, ahead.t[3] + c0};
+          accumulate_taps(acc + c0, v.t[0] + c0, v.t[1] + c0, v.t[2] + c0, v.t[3] + c0, w + g * 4, group,
+                          ahead_g);
+        }
       }
-    }
-    if (current.divisor != T(1)) {
-      for (int64_t c = 0; c < C; ++c) acc[c] /= current.divisor;
+      const T divisor = current.divisors[row - b0];
+      if (divisor != T(1)) {
+        for (int64_t c = 0; c < C; ++c) acc[c] /= divisor;
+      }
     }
     std::swap(current, next);
   }

@@ -58,18 +58,21 @@ void forward_rows(const AggregationProblem& pr, const std::vector<Map>& maps, T*
   const T* locations = pr.locations.data_ptr<T>();
   const T* weights = pr.weights.data_ptr<T>();
   at::parallel_for(0, pr.B * A, grain_for(pr.B * A, pass_work(pr)), [&](int64_t begin, int64_t end) {
-    const auto fill_row = [&](int64_t row, RowTaps<T>& taps, const T* zeros) {
-      const T* batch_feats = feats + row / A * pr.F * C;
-      for (int64_t pn = row * P * N; pn < (row + 1) * P * N; ++pn) {  // (b, a, p, n), flat
-        const T* loc = locations + pn * 2;
-        if (!location_valid(loc)) continue;
-        for (int64_t l = 0; l < L; ++l) {
-          const Map& m = maps[(pn % N) * L + l];
-          taps.add(batch_feats + m.base, location_tap(loc, pn, 0, m), m, zeros, weights + (pn * L + l) * G, G);
+    const auto fill_block = [&](int64_t b0, int64_t b1, RowBlock<T>& block, const T* zeros) {
+      for (int64_t row = b0; row < b1; ++row) {
+        const T* batch_feats = feats + row / A * pr.F * C;
+        for (int64_t pn = row * P * N; pn < (row + 1) * P * N; ++pn) {  // (b, a, p, n), flat
+          const T* loc = locations + pn * 2;
+          if (!location_valid(loc)) continue;
+          for (int64_t l = 0; l < L; ++l) {
+            const Map& m = maps[(pn % N) * L + l];
+            block.add(batch_feats + m.base, location_tap(loc, pn, 0, m), m, zeros, weights + (pn * L + l) * G, G);
+          }
         }
+        block.end_row(T(1));
       }
     };
-    sum_rows(begin, end, C, G, out, fill_row);
+    sum_rows(begin, end, C, G, out, fill_block);
   });
 }
 

@@ -5,8 +5,9 @@
 //  * planes (any strides, the NCHW fast path): a task owns whole (b, c) feature planes and walks each camera's
 //    entries sorted by image row, so a plane is read (and its gradient zeroed and scattered) while in cache;
 //  * channels-last (C stride 1): a task owns whole output rows (b, q) / gradient image rows and moves
-//    contiguous C-vectors with vectorised loops; the forward projects its rows itself, in the same pass, and
-//    prefetches each tap's vectors while the previous tap is summed (bilinear_taps.h's sum_rows).
+//    contiguous C-vectors with vectorised loops; the forward projects its rows itself, in the same pass (a
+//    block of rows at a time), and prefetches each tap's vectors while the previous tap is summed
+//    (bilinear_taps.h's sum_rows).
 // Every output element has exactly one owning task and every sum runs in a fixed order, so results are
 // bit-identical for any thread count; no atomics. Compiled with -ffp-contract=off so that the arithmetic
 // is the same as the reference chain's (projection, grid_sample's tap weights) operation for operation.
@@ -16,6 +17,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
+#include <vector>
 
 #include "bilinear_taps.h"
 #include "feature_sampling.h"
@@ -102,14 +105,6 @@ struct Camera {
   T eps, width, height;
 };
 
-template <typename T>
-struct Projection {  // one point projected by one lidar2img matrix
-  T x, y, z;      // the metric point
-  T hx, hy, hz;   // lidar2img (x, y, z, 1), rows 0-2
-  T u, v, depth;  // pixel coordinates and (clamped) depth
-  T gx, gy;       // grid_sample coordinates
-};
-
 // All 12 entries of a matrix's rows 0-2 (the ones the projection reads) are finite.
 template <typename T>
 inline bool matrix_finite(const T* m) {
@@ -118,35 +113,48 @@ inline bool matrix_finite(const T* m) {
   return ok;
 }
 
+// std::isfinite, in a form the compiler vectorises.
 template <typename T>
-inline Projection<T> project_point(const T* m, const T* r, const PointScale<T>& scale, const Camera<T>& cam) {
-  Projection<T> p;
-  p.x = r[0];
-  p.y = r[1];
-  p.z = r[2];
-  if (scale.active) {
-    p.x = p.x * scale.span[0] + scale.lo[0];
-    p.y = p.y * scale.span[1] + scale.lo[1];
-    p.z = p.z * scale.span[2] + scale.lo[2];
-  }
-  p.hx = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
-  p.hy = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
-  p.hz = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
-  p.depth = std::max(p.hz, cam.eps);
-  p.u = p.hx / p.depth;
-  p.v = p.hy / p.depth;
-  p.gx = (p.u / cam.width - T(0.5)) * T(2);
-  p.gy = (p.v / cam.height - T(0.5)) * T(2);
-  return p;
+inline bool finite(T v) {
+  return std::abs(v) <= std::numeric_limits<T>::max();
 }
 
-// A projection counts when everything is finite, it lies in front of the camera (depth > eps) and strictly
-// inside the image. (Every term is evaluated, without branches: projections are about 18% valid, at random.)
+// A block of points projected by one matrix, structure of arrays.
 template <typename T>
-inline bool projection_valid(const Projection<T>& p, bool matrix_ok, T eps) {
-  return matrix_ok & std::isfinite(p.x) & std::isfinite(p.y) & std::isfinite(p.z) & std::isfinite(p.hx) &
-         std::isfinite(p.hy) & std::isfinite(p.hz) & (p.hz > eps) & (p.gx > T(-1)) & (p.gx < T(1)) &
-         (p.gy > T(-1)) & (p.gy < T(1));
+struct ProjectedPoints {
+  T *u, *v, *depth;  // pixel coordinates and (clamped) depth
+  T *gx, *gy;        // grid_sample coordinates
+  int32_t* ok;       // 1 when the projection counts
+};
+
+// Projects the n metric points (x, y, z) by the rows 0-2 of lidar2img matrix m, in a branch-free loop that the
+// compiler vectorises (the projections are about 18% valid, at random; every pointer is a separate array). A
+// projection counts when everything is finite, it lies in front of the camera (depth > eps) and strictly
+// inside the image.
+template <typename T>
+void project_points(const T* m, bool matrix_ok, const T* __restrict x, const T* __restrict y,
+                    const T* __restrict z, int64_t n, const Camera<T>& cam, T* __restrict u, T* __restrict v,
+                    T* __restrict depth, T* __restrict gx, T* __restrict gy, int32_t* __restrict ok) {
+  const T m0 = m[0], m1 = m[1], m2 = m[2], m3 = m[3], m4 = m[4], m5 = m[5], m6 = m[6], m7 = m[7];
+  const T m8 = m[8], m9 = m[9], m10 = m[10], m11 = m[11];
+  const T eps = cam.eps, width = cam.width, height = cam.height;
+  const bool matrix = matrix_ok;
+  for (int64_t i = 0; i < n; ++i) {
+    const T px = x[i], py = y[i], pz = z[i];
+    const T hx = m0 * px + m1 * py + m2 * pz + m3;
+    const T hy = m4 * px + m5 * py + m6 * pz + m7;
+    const T hz = m8 * px + m9 * py + m10 * pz + m11;
+    const T d = hz < eps ? eps : hz;  // std::max(hz, eps)
+    const T pu = hx / d, pv = hy / d;
+    const T a = (pu / width - T(0.5)) * T(2), b = (pv / height - T(0.5)) * T(2);
+    u[i] = pu;
+    v[i] = pv;
+    depth[i] = d;
+    gx[i] = a;
+    gy[i] = b;
+    ok[i] = matrix & finite(px) & finite(py) & finite(pz) & finite(hx) & finite(hy) & finite(hz) & (hz > eps) &
+            (a > T(-1)) & (a < T(1)) & (b > T(-1)) & (b < T(1));
+  }
 }
 
 // The masked average's divisor of an output row with `count` valid projections: its number of samples.
@@ -166,27 +174,51 @@ class Projector {
     for (int64_t bn = 0; bn < pr.B * pr.N; ++bn) matrix_ok_.push_back(matrix_finite(matrices_ + bn * 16));
   }
 
-  // Projects the N * P points of row = b * Q + q: writes the row's mask (when given) and appends its valid
-  // projections to `out` as entries, in (n, p) order. Returns their number.
-  int64_t project_row(int64_t row, bool* mask, std::vector<Entry<T>>& out) const {
-    const int64_t b = row / Q_, q = row % Q_;
-    const size_t before = out.size();
-    out.resize(before + N_ * P_);  // room for all; every projection is stored and kept when valid (no branch)
-    Entry<T>* next = out.data() + before;
-    for (int64_t n = 0; n < N_; ++n) {
-      const T* m = matrices_ + (b * N_ + n) * 16;
-      const bool matrix_ok = matrix_ok_[b * N_ + n] != 0;
-      for (int64_t p = 0; p < P_; ++p) {
-        const Projection<T> pj = project_point(m, points_ + (row * P_ + p) * 3, scale_, cam_);
-        const bool ok = projection_valid(pj, matrix_ok, cam_.eps);
-        if (mask != nullptr) mask[(row * N_ + n) * P_ + p] = ok;
-        *next = {b, q, n, p, pj.x, pj.y, pj.z, pj.u, pj.v, pj.depth, pj.gx, pj.gy};
-        next += ok;
+  // Projects the N * P points of every row in [begin, end) (row = b * Q + q): writes their mask (when given)
+  // and appends their valid projections to `entries` in (row, n, p) order; row_end[row - begin] is where the
+  // row's entries end. Rows go a block at a time, camera by camera.
+  void project_rows(int64_t begin, int64_t end, bool* mask, std::vector<Entry<T>>& entries,
+                    std::vector<size_t>& row_end) const {
+    constexpr int64_t kRows = 64;
+    const int64_t N = N_, P = P_;
+    std::vector<T> buffer((3 + 5 * N) * kRows * P);
+    std::vector<int32_t> ok(N * kRows * P);
+    row_end.resize(end - begin);
+    for (int64_t r0 = begin; r0 < end;) {
+      const int64_t b = r0 / Q_, r1 = std::min({end, (b + 1) * Q_, r0 + kRows}), n = (r1 - r0) * P;
+      T* x = buffer.data();  // the metric points, after pc_range's denormalisation
+      T* y = x + n;
+      T* z = y + n;
+      for (int64_t i = 0; i < n; ++i) {
+        const T* r = points_ + (r0 * P + i) * 3;
+        x[i] = scale_.active ? r[0] * scale_.span[0] + scale_.lo[0] : r[0];
+        y[i] = scale_.active ? r[1] * scale_.span[1] + scale_.lo[1] : r[1];
+        z[i] = scale_.active ? r[2] * scale_.span[2] + scale_.lo[2] : r[2];
       }
+      std::vector<ProjectedPoints<T>> cams(N);
+      for (int64_t c = 0; c < N; ++c) {
+        T* f = z + n + c * 5 * n;
+        const ProjectedPoints<T> pc{f, f + n, f + 2 * n, f + 3 * n, f + 4 * n, ok.data() + c * n};
+        project_points(matrices_ + (b * N + c) * 16, matrix_ok_[b * N + c] != 0, x, y, z, n, cam_, pc.u, pc.v,
+                       pc.depth, pc.gx, pc.gy, pc.ok);
+        cams[c] = pc;
+      }
+      for (int64_t row = r0; row < r1; ++row) {
+        const int64_t q = row % Q_;
+        for (int64_t c = 0; c < N; ++c) {
+          const ProjectedPoints<T>& pc = cams[c];
+          for (int64_t p = 0; p < P; ++p) {
+            const int64_t i = (row - r0) * P + p;
+            if (mask != nullptr) mask[(row * N + c) * P + p] = pc.ok[i] != 0;
+            if (pc.ok[i]) {
+              entries.push_back({b, q, c, p, x[i], y[i], z[i], pc.u[i], pc.v[i], pc.depth[i], pc.gx[i], pc.gy[i]});
+            }
+          }
+        }
+        row_end[row - begin] = entries.size();
+      }
+      r0 = r1;
     }
-    const int64_t count = next - (out.data() + before);
-    out.resize(before + count);
-    return count;
   }
 
  private:
@@ -203,15 +235,14 @@ class Projector {
 template <typename T>
 void project_entries(const SamplingProblem& pr, bool* mask, Geometry<T>& geo) {
   const int64_t rows = pr.B * pr.Q;
-  const Projector<T> projector(pr);
+  std::vector<size_t> row_end;
+  Projector<T>(pr).project_rows(0, rows, mask, geo.entries, row_end);
   geo.row_start.assign(rows + 1, 0);
   geo.row_denominator.assign(rows, T(1));
   for (int64_t row = 0; row < rows; ++row) {
-    geo.row_start[row] = static_cast<int64_t>(geo.entries.size());
-    const int64_t count = projector.project_row(row, mask, geo.entries);
-    geo.row_denominator[row] = average_divisor<T>(count, pr.L);
+    geo.row_start[row + 1] = static_cast<int64_t>(row_end[row]);
+    geo.row_denominator[row] = average_divisor<T>(geo.row_start[row + 1] - geo.row_start[row], pr.L);
   }
-  geo.row_start[rows] = static_cast<int64_t>(geo.entries.size());
 }
 
 // Every entry's attention weights per (level, group): the caller's weights, or 1 for the masked average.
@@ -381,8 +412,8 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
   });
 }
 
-// Channels-last forward in one pass: a task owns output rows (b, q), projects their points (writing their mask)
-// and sums their taps with sum_rows, in (camera, point, level) order.
+// Channels-last forward in one pass: a task owns output rows (b, q), projects their points a block of rows at a
+// time (writing their mask) and sums their taps with sum_rows, in (camera, point, level) order.
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask, T* out) {
   const int64_t N = pr.N, P = pr.P, L = pr.L, G = pr.G;
@@ -393,20 +424,26 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
   const int64_t work = pr.B * pr.Q * N * P * L * pr.C;
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     std::vector<Entry<T>> entries;
-    const auto fill_row = [&](int64_t row, RowTaps<T>& taps, const T* zeros) {
+    std::vector<size_t> row_end;
+    const auto fill_block = [&](int64_t b0, int64_t b1, RowBlock<T>& block, const T* zeros) {
       entries.clear();
-      const int64_t count = projector.project_row(row, mask, entries);
-      if (weights == nullptr) taps.divisor = average_divisor<T>(count, L);
-      for (const Entry<T>& en : entries) {
-        const T* coefficient = weights == nullptr ? &one : weights + ((row * N + en.n) * P + en.p) * L * G;
-        for (int64_t l = 0; l < L; ++l) {
-          const Level& lv = levels[l];
-          taps.add(data[l] + en.b * lv.sB + en.n * lv.sN, make_tap(en, 0, lv), lv, zeros,
-                   weights == nullptr ? coefficient : coefficient + l * G, G);
+      projector.project_rows(b0, b1, mask, entries, row_end);
+      size_t e = 0;
+      for (int64_t row = b0; row < b1; ++row) {
+        const size_t first = e;
+        for (; e < row_end[row - b0]; ++e) {
+          const Entry<T>& en = entries[e];
+          const T* coefficient = weights == nullptr ? &one : weights + ((row * N + en.n) * P + en.p) * L * G;
+          for (int64_t l = 0; l < L; ++l) {
+            const Level& lv = levels[l];
+            block.add(data[l] + en.b * lv.sB + en.n * lv.sN, make_tap(en, 0, lv), lv, zeros,
+                      weights == nullptr ? coefficient : coefficient + l * G, G);
+          }
         }
+        block.end_row(weights == nullptr ? average_divisor<T>(static_cast<int64_t>(e - first), L) : T(1));
       }
     };
-    sum_rows(begin, end, pr.C, G, out, fill_row);
+    sum_rows(begin, end, pr.C, G, out, fill_block);
   });
 }
 

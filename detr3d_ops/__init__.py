@@ -16,6 +16,7 @@ from detr3d_ops import (
     _registration,  # noqa: F401  (registers fake kernels and autograd)
     reference,
 )
+from detr3d_ops._dispatch import call_op
 from detr3d_ops._validation import SamplingArgs, autocast_to_float32, normalize
 from detr3d_ops.deformable_aggregation import (
     DeformableAggregationFunction,
@@ -92,21 +93,5 @@ def _has_fused_kernels(device: torch.device) -> bool:
 
 
 def _fused(args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
-    op_args = args.op_args()
-    if _records_gradients(args):
-        return torch.ops.detr3d_ops.feature_sampling(*op_args)
-    # Nothing to differentiate: go straight to the kernel, as torch.library's autograd kernel itself does in
-    # that case, without its Python layer (about 0.1 ms a call here, 5-10% of the paper configuration's
-    # forward; inference runs six calls per frame).
-    with torch._C._AutoDispatchBelowAutograd():
-        return torch.ops.detr3d_ops.feature_sampling(*op_args)
-
-
-def _records_gradients(args: SamplingArgs) -> bool:
-    """Whether autograd must see this call: grad mode is on and an input requires grad, or a compiler traces it."""
-    if torch.compiler.is_compiling():
-        return True
-    if not torch.is_grad_enabled():
-        return False
-    tensors = (*args.feats, args.reference_points, args.lidar2img, args.weights)
-    return any(t is not None and t.requires_grad for t in tensors)
+    differentiable = (*args.feats, args.reference_points, args.lidar2img, args.weights)
+    return call_op(torch.ops.detr3d_ops.feature_sampling, differentiable, *args.op_args())

@@ -21,6 +21,7 @@ from detr3d_ops import (
     aggregation_torch,
 )
 from detr3d_ops._aggregation_args import as_float32_if_low_precision, check_aggregation_args, map_layout
+from detr3d_ops._dispatch import call_op
 
 __all__ = [
     "DeformableAggregationFunction",
@@ -71,8 +72,14 @@ def deformable_aggregation(
         return aggregation_torch.deformable_aggregation(
             mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights
         )
-    return torch.ops.detr3d_ops.deformable_aggregation(
-        mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights
+    return call_op(
+        torch.ops.detr3d_ops.deformable_aggregation,
+        (mc_ms_feat, sampling_location, weights),
+        mc_ms_feat,
+        spatial_shape,
+        scale_start_index,
+        sampling_location,
+        weights,
     )
 
 

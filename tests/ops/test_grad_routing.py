@@ -1,4 +1,4 @@
-"""The fused op skips torch.library's autograd layer when nothing is differentiated (detr3d_ops._fused).
+"""Both ops skip torch.library's autograd layer when nothing is differentiated (detr3d_ops._dispatch.call_op).
 
 The short route must give the same bits as the autograd route, and autograd must still see every call that
 needs a gradient: grad mode on and any one input requiring grad.
@@ -46,3 +46,30 @@ def test_one_input_requiring_grad_is_enough_for_autograd(which):
     (grad,) = torch.autograd.grad(out.sum(), [tensors[leaf]])
     assert grad.shape == tensors[leaf].shape and torch.isfinite(grad).all()
     assert grad.abs().sum() > 0
+
+
+def aggregation_inputs() -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    maps = [torch.randn(1, 2, 8, h, w, generator=gen) for h, w in ((6, 10), (3, 5))]
+    feat, shapes, starts = detr3d_ops.feature_maps_format(maps)
+    locations = torch.rand(1, 5, 3, 2, 2, generator=gen) * 1.2 - 0.1  # some outside the image
+    weights = torch.rand(1, 5, 3, 2, 2, 4, generator=gen)
+    return [feat, shapes, starts, locations, weights]
+
+
+def test_aggregation_without_gradients_has_no_graph_and_the_same_bits():
+    feat, shapes, starts, locations, weights = aggregation_inputs()
+    with torch.no_grad():
+        out = detr3d_ops.deformable_aggregation(feat, shapes, starts, locations, weights)
+    graph_out = detr3d_ops.deformable_aggregation(feat.requires_grad_(), shapes, starts, locations, weights)
+    assert out.grad_fn is None and graph_out.grad_fn is not None
+    assert torch.equal(out, graph_out.detach())
+
+
+@pytest.mark.parametrize("which", [0, 3, 4])  # mc_ms_feat, sampling_location, weights
+def test_aggregation_one_input_requiring_grad_is_enough_for_autograd(which):
+    inputs = aggregation_inputs()
+    inputs[which].requires_grad_(True)
+    out = detr3d_ops.deformable_aggregation(*inputs)
+    (grad,) = torch.autograd.grad(out.sum(), [inputs[which]])
+    assert grad.shape == inputs[which].shape and grad.abs().sum() > 0

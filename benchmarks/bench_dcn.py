@@ -16,7 +16,6 @@ and of every parameter. Functions alternate after warm-up; medians (min-max) in 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ import torch.nn.functional as F
 from detr3d.models.dcn import ModulatedDeformConv2dPack, modulated_deform_conv2d
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_sampling import interleaved  # noqa: E402
+from bench_sampling import interleaved, write_json  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -137,9 +136,7 @@ def main(argv: list[str] | None = None) -> None:
                 label = ""
             rows.append({"shape": shape.__dict__, "threads": nthreads, "dtype": args.dtype, "timings_ms": t})
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"torch": torch.__version__, "reps": reps, "results": rows}, fh, indent=1)
-        print(f"wrote {args.json}")
+        write_json(args.json, {"torch": torch.__version__, "reps": reps, "results": rows})
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ for all six decoder layers (its cost is printed too). Prints ratios, never asser
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable
@@ -30,7 +29,13 @@ from detr3d.datasets.rig import camera_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from bench_sampling import BANDWIDTH_REPS, copy_bandwidth, forward_bandwidth, interleaved  # noqa: E402
+from bench_sampling import (  # noqa: E402
+    BANDWIDTH_REPS,
+    copy_bandwidth,
+    forward_bandwidth,
+    interleaved,
+    write_json,
+)
 from sparse4d_reference import pytorch_path_aggregation  # noqa: E402
 
 IMAGE_WH = (704, 256)
@@ -245,9 +250,7 @@ def main(argv: list[str] | None = None) -> None:
         rows.append({"case": "six layers", "threads": nthreads, "timings_ms": t})
         print()
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"torch": torch.__version__, "reps": reps, "results": rows}, fh, indent=1)
-        print(f"wrote {args.json}")
+        write_json(args.json, {"torch": torch.__version__, "reps": reps, "results": rows})
 
 
 if __name__ == "__main__":

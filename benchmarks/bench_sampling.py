@@ -190,6 +190,13 @@ def forward_bandwidth(
     return out
 
 
+def write_json(path: str, report: dict) -> None:
+    """Write a benchmark's results (--json) and say where."""
+    with open(path, "w") as fh:
+        json.dump(report, fh, indent=1)
+    print(f"wrote {path}")
+
+
 def _memory_probe(which: str, cfg_json: str) -> None:
     """Child-process body of `peak_memory`: one forward+backward, peak RSS growth over the inputs (MB)."""
 
@@ -423,9 +430,7 @@ def main(argv: list[str] | None = None) -> None:
         )
         rows.append({"section": "peak memory", **cfg.__dict__, "memory": mem})
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=1)
-        print(f"wrote {args.json}")
+        write_json(args.json, report)
 
 
 if __name__ == "__main__":

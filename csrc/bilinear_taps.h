@@ -1,9 +1,10 @@
 // Bilinear taps on channels-last maps, shared by the CPU kernels of feature_sampling and
 // deformable_aggregation: a sample's footprint on one map (a "tap": four offsets and weights, grid_sample's
 // zeros padding), the loops that read a tap's four C-vectors per channel group (the forward's row sums, with
-// their prefetching, and the backward's sums), and the deterministic owner-writes feature gradient: one task zeroes one gradient image row and
-// gathers, in a fixed order, every tap that touches it, so no two tasks write the same memory and the bits do
-// not depend on the thread count. Also: the parallel grain and the gradient buffers.
+// their prefetching, and the backward's sums), and the deterministic owner-writes feature gradient: one task
+// zeroes one gradient image row and gathers, in a fixed order, every tap that touches it, so no two tasks
+// write the same memory and the bits do not depend on the thread count. Also: the parallel grain and the
+// gradient buffers.
 //
 // A "map" is any struct with fields H, W (size) and sY, sX (element strides of its rows and pixels).
 #pragma once

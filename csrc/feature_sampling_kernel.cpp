@@ -183,6 +183,7 @@ class Projector {
     const int64_t N = N_, P = P_;
     std::vector<T> buffer((3 + 5 * N) * kRows * P);
     std::vector<int32_t> ok(N * kRows * P);
+    std::vector<ProjectedPoints<T>> cams(N);
     row_end.resize(end - begin);
     for (int64_t r0 = begin; r0 < end;) {
       const int64_t b = r0 / Q_, r1 = std::min({end, (b + 1) * Q_, r0 + kRows}), n = (r1 - r0) * P;
@@ -195,7 +196,6 @@ class Projector {
         y[i] = scale_.active ? r[1] * scale_.span[1] + scale_.lo[1] : r[1];
         z[i] = scale_.active ? r[2] * scale_.span[2] + scale_.lo[2] : r[2];
       }
-      std::vector<ProjectedPoints<T>> cams(N);
       for (int64_t c = 0; c < N; ++c) {
         T* f = z + n + c * 5 * n;
         const ProjectedPoints<T> pc{f, f + n, f + 2 * n, f + 3 * n, f + 4 * n, ok.data() + c * n};
@@ -310,7 +310,7 @@ void weight_taps(const SamplingProblem& pr, Geometry<T>& geo) {
 }
 
 // Everything the plane kernels and the backward need from the geometry, computed once per call; `mask`
-// (B, Q, N, P) when not null. (The channels-last forward projects row by row instead.)
+// (B, Q, N, P) when not null. (The channels-last forward projects its rows itself, a block at a time.)
 template <typename T>
 Geometry<T> build_geometry(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask) {
   Geometry<T> geo;
@@ -420,7 +420,8 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
   const std::vector<const T*> data = level_data<T>(pr);
   const T* weights = pr.weights ? pr.weights->data_ptr<T>() : nullptr;
   const Projector<T> projector(pr);
-  const T one = T(1);  // the masked average's coefficient (G = 1)
+  const T one = T(1);  // the masked average's coefficient (G = 1), the same on every level
+  const int64_t level_stride = weights == nullptr ? 0 : G;
   const int64_t work = pr.B * pr.Q * N * P * L * pr.C;
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     std::vector<Entry<T>> entries;
@@ -437,7 +438,7 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
           for (int64_t l = 0; l < L; ++l) {
             const Level& lv = levels[l];
             block.add(data[l] + en.b * lv.sB + en.n * lv.sN, make_tap(en, 0, lv), lv, zeros,
-                      weights == nullptr ? coefficient : coefficient + l * G, G);
+                      coefficient + l * level_stride, G);
           }
         }
         block.end_row(weights == nullptr ? average_divisor<T>(static_cast<int64_t>(e - first), L) : T(1));

@@ -15,9 +15,9 @@ namespace detr3d_ops {
 // level is non-overlapping and dense (the entry point makes other layouts contiguous).
 struct SamplingProblem {
   std::vector<at::Tensor> feats;         // L x (B, N, C, H_l, W_l), any dense strides
-  at::Tensor reference_points;           // (B, Q, P, 3), contiguous
+  at::Tensor reference_points;           // (B, Q, P, 3) or, P = 1, (B, Q, 3); contiguous
   at::Tensor lidar2img;                  // (B, N, 4, 4), contiguous
-  std::optional<at::Tensor> weights;     // (B, Q, N, P, L, G), contiguous; none = masked average
+  std::optional<at::Tensor> weights;     // (B, Q, N, P, L, G) or, G = 1, (B, Q, N, P, L); contiguous; none = masked average
   std::optional<std::array<double, 6>> pc_range;  // denormalise points when given
   double image_height = 0, image_width = 0, eps = 0;
   int64_t B = 0, N = 0, C = 0, Q = 0, P = 0, L = 0, G = 1;

@@ -1,7 +1,7 @@
 // Schema, argument checks and CPU registration of detr3d_ops::feature_sampling and its backward.
 //
-// The Python wrapper validates the public arguments with friendlier messages; these checks exist so that a
-// direct torch.ops call can never make the kernels read or write out of bounds.
+// The op takes the public forms of the points and weights; its checks are the tensor checks of a plain CPU call
+// (the Python wrapper checks only the scalars there) and keep any direct torch.ops call in bounds.
 #include <Python.h>
 #include <ATen/MemoryOverlap.h>
 #include <torch/library.h>
@@ -14,22 +14,44 @@
 namespace detr3d_ops {
 namespace {
 
-void check_float(const at::Tensor& t, const char* name, at::ScalarType dtype) {
-  TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected dtype ", dtype, " like feats[0], got ",
-                   t.scalar_type());
-  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
+// The Python wrapper leaves the tensor checks of a plain CPU call to these (its own, in _validation.py, serve the
+// fake kernels and the reference chain): each check and message here is the same as there, in the same order,
+// so that a misuse reads the same on every path. Shapes and dtypes are written as Python writes them.
+std::string py_shape(at::IntArrayRef shape) {
+  std::string out = "(";
+  for (size_t i = 0; i < shape.size(); ++i) out += (i ? ", " : "") + std::to_string(shape[i]);
+  return out + (shape.size() == 1 ? ",)" : ")");
+}
+
+std::string py_dtype(at::ScalarType dtype) { return "torch." + std::string(c10::getDtypeNames(dtype).first); }
+
+void check_floating(const at::Tensor& t, const std::string& name) {
+  TORCH_CHECK_TYPE(at::isFloatingType(t.scalar_type()), name,
+                   ": expected a floating-point tensor (float32 or float64), got ", py_dtype(t.scalar_type()));
+}
+
+// dtype and device of tensor `name` against those of `like` (named `like_name`).
+void check_like(const at::Tensor& t, const std::string& name, const at::Tensor& like, const std::string& like_name) {
+  TORCH_CHECK_TYPE(t.scalar_type() == like.scalar_type(), name, ": expected dtype ", py_dtype(like.scalar_type()),
+                   " like ", like_name, ", got ", py_dtype(t.scalar_type()));
+  TORCH_CHECK_VALUE(t.device() == like.device(), name, ": expected device ", like.device(), " like ", like_name,
+                    ", got ", t.device());
 }
 
 SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& reference_points,
                              const at::Tensor& lidar2img, double image_height, double image_width,
                              std::optional<at::ArrayRef<double>> pc_range, const std::optional<at::Tensor>& weights,
                              double eps) {
-  TORCH_CHECK_VALUE(!feats.empty(), "feats: expected at least one feature level, got none");
+  TORCH_CHECK_VALUE(!feats.empty(), "feats: expected at least one feature level, got an empty sequence");
   const at::Tensor& first = feats[0];
-  TORCH_CHECK_VALUE(first.dim() == 5, "feats[0]: expected a 5-D tensor (B, N, C, H, W), got ", first.sizes());
+  check_floating(first, "feats[0]");
+  TORCH_CHECK_VALUE(first.dim() == 5, "feats[0]: expected a 5-D tensor (B, N, C, H, W), got shape ",
+                    py_shape(first.sizes()));
   const auto dtype = first.scalar_type();
   TORCH_CHECK_TYPE(dtype == at::kFloat || dtype == at::kDouble, "feats[0]: expected float32 or float64, got ",
-                   dtype);
+                   py_dtype(dtype));
+  // Only a direct torch.ops call can get here with another device: the dispatcher picks this kernel for CPU.
+  TORCH_CHECK_VALUE(first.device().is_cpu(), "feats[0]: expected a CPU tensor, got device ", first.device());
   SamplingProblem p;
   p.B = first.size(0);
   p.N = first.size(1);
@@ -38,35 +60,43 @@ SamplingProblem make_problem(const at::TensorList feats, const at::Tensor& refer
   for (int64_t l = 0; l < p.L; ++l) {
     const at::Tensor& f = feats[l];
     const std::string name = "feats[" + std::to_string(l) + "]";
-    TORCH_CHECK_VALUE(f.dim() == 5, name, ": expected a 5-D tensor (B, N, C, H, W), got ", f.sizes());
-    check_float(f, name.c_str(), dtype);
-    TORCH_CHECK_VALUE(f.size(0) == p.B && f.size(1) == p.N && f.size(2) == p.C, name,
-                      ": expected (B, N, C) = (", p.B, ", ", p.N, ", ", p.C, ") like feats[0], got ", f.sizes());
-    TORCH_CHECK_VALUE(f.size(3) >= 1 && f.size(4) >= 1, name, ": expected H and W >= 1, got ", f.sizes());
+    check_floating(f, name);
+    TORCH_CHECK_VALUE(f.dim() == 5, name, ": expected a 5-D tensor (B, N, C, H, W), got shape ", py_shape(f.sizes()));
+    check_like(f, name, first, "feats[0]");
+    TORCH_CHECK_VALUE(f.size(0) == p.B && f.size(1) == p.N && f.size(2) == p.C, name, ": expected (B, N, C) = (",
+                      p.B, ", ", p.N, ", ", p.C, ") like feats[0], got ", py_shape(f.sizes().slice(0, 3)));
+    TORCH_CHECK_VALUE(f.size(3) >= 1 && f.size(4) >= 1, name, ": expected H and W >= 1, got shape ",
+                      py_shape(f.sizes()));
     p.feats.push_back(f.is_non_overlapping_and_dense() ? f : f.contiguous());
   }
-  TORCH_CHECK_VALUE(reference_points.dim() == 4 && reference_points.size(0) == p.B &&
-                        reference_points.size(3) == 3,
-                    "reference_points: expected shape (B=", p.B, ", Q, P, 3), got ", reference_points.sizes());
-  check_float(reference_points, "reference_points", dtype);
-  p.Q = reference_points.size(1);
-  p.P = reference_points.size(2);
-  p.reference_points = reference_points.contiguous();
+  // (B, Q, 3) is (B, Q, 1, 3) and weights (B, Q, N, P, L) are (B, Q, N, P, L, 1): the same memory, so the
+  // kernels read either form, and each gradient comes back in its input's form.
+  const at::Tensor& points = reference_points;
+  check_floating(points, "reference_points");
+  TORCH_CHECK_VALUE((points.dim() == 3 || points.dim() == 4) && points.size(0) == p.B && points.size(-1) == 3,
+                    "reference_points: expected shape (B=", p.B, ", Q, 3) or (B=", p.B, ", Q, P, 3), got ",
+                    py_shape(points.sizes()));
+  check_like(points, "reference_points", first, "feats");
+  p.Q = points.size(1);
+  p.P = points.dim() == 4 ? points.size(2) : 1;
+  p.reference_points = points.contiguous();
+  check_floating(lidar2img, "lidar2img");
   TORCH_CHECK_VALUE(lidar2img.dim() == 4 && lidar2img.size(0) == p.B && lidar2img.size(1) == p.N &&
                         lidar2img.size(2) == 4 && lidar2img.size(3) == 4,
-                    "lidar2img: expected shape (B=", p.B, ", N=", p.N, ", 4, 4), got ", lidar2img.sizes());
-  check_float(lidar2img, "lidar2img", dtype);
+                    "lidar2img: expected shape (B=", p.B, ", N=", p.N, ", 4, 4), got ", py_shape(lidar2img.sizes()));
+  check_like(lidar2img, "lidar2img", first, "feats");
   p.lidar2img = lidar2img.contiguous();
   if (weights.has_value()) {
     const at::Tensor& w = *weights;
-    TORCH_CHECK_VALUE(w.dim() == 6 && w.size(0) == p.B && w.size(1) == p.Q && w.size(2) == p.N &&
-                          w.size(3) == p.P && w.size(4) == p.L && w.size(5) >= 1,
-                      "weights: expected shape (B, Q, N, P, L, G) = (", p.B, ", ", p.Q, ", ", p.N, ", ", p.P,
-                      ", ", p.L, ", G), got ", w.sizes());
-    TORCH_CHECK_VALUE(p.C % w.size(5) == 0, "weights: the group count G=", w.size(5),
-                      " must divide the channel count C=", p.C);
-    check_float(w, "weights", dtype);
-    p.G = w.size(5);
+    check_floating(w, "weights");
+    const bool grouped = w.dim() == 6;
+    TORCH_CHECK_VALUE((w.dim() == 5 || grouped) && w.size(0) == p.B && w.size(1) == p.Q && w.size(2) == p.N &&
+                          w.size(3) == p.P && w.size(4) == p.L && (!grouped || w.size(5) >= 1),
+                      "weights: expected shape (B, Q, N, P, L) = (", p.B, ", ", p.Q, ", ", p.N, ", ", p.P, ", ", p.L,
+                      ") or (B, Q, N, P, L, G), got ", py_shape(w.sizes()));
+    p.G = grouped ? w.size(5) : 1;
+    TORCH_CHECK_VALUE(p.C % p.G == 0, "weights: the group count G=", p.G, " must divide the channel count C=", p.C);
+    check_like(w, "weights", first, "feats");
     p.weights = w.contiguous();
   }
   if (pc_range.has_value()) {
@@ -99,7 +129,7 @@ void check_grad_out(const at::Tensor& grad_out, const SamplingProblem& problem) 
                         grad_out.size(2) == problem.C,
                     "grad_out: expected shape (B, Q, C) = (", problem.B, ", ", problem.Q, ", ", problem.C,
                     "), got ", grad_out.sizes());
-  check_float(grad_out, "grad_out", problem.feats[0].scalar_type());
+  check_like(grad_out, "grad_out", problem.feats[0], "feats");
 }
 
 std::tuple<at::Tensor, at::Tensor> feature_sampling_cpu(const at::TensorList feats,
@@ -154,7 +184,7 @@ void feature_sampling_accumulate_grad_cpu(at::TensorList grad_feats, const at::T
     const at::Tensor& g = grad_feats[l];
     const at::Tensor& f = problem.feats[l];
     const std::string name = "grad_feats[" + std::to_string(l) + "]";
-    check_float(g, name.c_str(), f.scalar_type());
+    check_like(g, name, f, "feats[" + std::to_string(l) + "]");
     TORCH_CHECK_VALUE(g.sizes() == f.sizes() && g.strides() == f.strides(), name, ": expected the shape ",
                       f.sizes(), " and strides ", f.strides(), " of feats[", l, "] (dense), got ", g.sizes(),
                       " and ", g.strides());

@@ -17,7 +17,7 @@ from detr3d_ops import (
     reference,
 )
 from detr3d_ops._dispatch import call_op
-from detr3d_ops._validation import SamplingArgs, autocast_to_float32, normalize
+from detr3d_ops._validation import SamplingArgs, autocast_to_float32, check_scalars, normalize
 from detr3d_ops.deformable_aggregation import (
     DeformableAggregationFunction,
     deformable_aggregation,
@@ -65,6 +65,9 @@ def feature_sampling(
     Computes in float32 or float64 (all tensors of one dtype). Under autocast (mixed precision), bfloat16
     and float16 inputs are computed in float32 and the outputs are float32 (autocast's float32 policy).
     """
+    if _plain_cpu_call(feats, reference_points, lidar2img, weights):
+        height, width, pc_range, eps = check_scalars(image_size, pc_range, eps)
+        return _fused(feats, reference_points, lidar2img, height, width, pc_range, weights, eps)
     shared = feats if isinstance(feats, SharedFeatures) else None
     levels = shared.inputs if shared is not None else feats
     if shared is None and isinstance(levels, list | tuple):
@@ -72,6 +75,27 @@ def feature_sampling(
     reference_points, lidar2img, weights = autocast_to_float32([reference_points, lidar2img, weights])
     args = normalize(levels, reference_points, lidar2img, image_size, pc_range, weights, eps)
     return _implementation(args, shared)(args)
+
+
+def _plain_cpu_call(feats: object, reference_points: object, lidar2img: object, weights: object) -> bool:
+    """A list of CPU tensors and CPU tensors, outside CPU autocast, where the op has kernels: the call the op
+    takes as it is, its own checks then covering the tensors. Everything else (SharedFeatures, autocast, other devices, arguments of
+    the wrong type) goes through `normalize`'s checks first."""
+    return (
+        isinstance(feats, list | tuple)
+        and len(feats) > 0
+        and all(isinstance(f, torch.Tensor) and f.is_cpu for f in feats)
+        and isinstance(reference_points, torch.Tensor)
+        and reference_points.is_cpu
+        and isinstance(lidar2img, torch.Tensor)
+        and lidar2img.is_cpu
+        and (weights is None or (isinstance(weights, torch.Tensor) and weights.is_cpu))
+        and not torch.is_autocast_enabled("cpu")
+        and _has_fused_kernels(_CPU)
+    )
+
+
+_CPU = torch.device("cpu")
 
 
 _Sampler = Callable[[SamplingArgs], tuple[torch.Tensor, torch.Tensor]]
@@ -84,7 +108,11 @@ def _implementation(args: SamplingArgs, shared: SharedFeatures | None) -> _Sampl
         return reference._sample
     if shared is not None:
         return shared.sample
-    return _fused
+    return _fused_canonical
+
+
+def _fused_canonical(args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
+    return _fused(*args.op_args())
 
 
 def _has_fused_kernels(device: torch.device) -> bool:
@@ -92,6 +120,25 @@ def _has_fused_kernels(device: torch.device) -> bool:
     return device.type == "cpu"
 
 
-def _fused(args: SamplingArgs) -> tuple[torch.Tensor, torch.Tensor]:
-    differentiable = (*args.feats, args.reference_points, args.lidar2img, args.weights)
-    return call_op(torch.ops.detr3d_ops.feature_sampling, differentiable, *args.op_args())
+def _fused(
+    feats: Sequence[torch.Tensor],
+    reference_points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_height: float,
+    image_width: float,
+    pc_range: Sequence[float] | None,
+    weights: torch.Tensor | None,
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    return call_op(
+        torch.ops.detr3d_ops.feature_sampling.default,
+        (*feats, reference_points, lidar2img, weights),
+        list(feats),
+        reference_points,
+        lidar2img,
+        image_height,
+        image_width,
+        pc_range,
+        weights,
+        eps,
+    )

@@ -19,7 +19,8 @@ def _check(args: OpArgs) -> None:
 def _feature_sampling_fake(*inputs):
     args = OpArgs(*inputs)
     _check(args)
-    B, Q, P, _ = args.reference_points.shape
+    points = args.reference_points
+    B, Q, P = points.shape[0], points.shape[1], points.shape[2] if points.dim() == 4 else 1
     N, C = args.feats[0].shape[1], args.feats[0].shape[2]
     out = args.reference_points.new_empty((B, Q, C))
     mask = args.reference_points.new_empty((B, Q, N, P), dtype=torch.bool)

@@ -1,7 +1,8 @@
 """Argument checking and normalisation shared by the fused op, its fake kernel and the reference chain.
 
-Every misuse is reported here, at the boundary, with the argument's name and the expected vs actual value;
-the C++ kernels re-check shapes only so that a direct `torch.ops` call can never read out of bounds.
+Every misuse is reported with the argument's name and the expected vs actual value. The scalars are checked
+here on every path; the tensors here for the fake kernels, the reference chain and SharedFeatures, and by the
+C++ op itself for a plain CPU call, with the same checks and messages (tests/ops/test_ops.py compares them).
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ class OpArgs(NamedTuple):
 
 @dataclass(frozen=True)
 class SamplingArgs:
-    """Inputs in the op's canonical form: points (B, Q, P, 3), weights (B, Q, N, P, L, G) or None."""
+    """Checked inputs in canonical form (the reference chain's): points (B, Q, P, 3), weights
+    (B, Q, N, P, L, G) or None. The op also takes (B, Q, 3) points and (B, Q, N, P, L) weights."""
 
     feats: tuple[torch.Tensor, ...]
     reference_points: torch.Tensor
@@ -147,7 +149,9 @@ def check_tensors(
     lidar2img: torch.Tensor,
     weights: torch.Tensor | None,
 ) -> None:
-    """Check the canonical-form tensors: points (B, Q, P, 3), weights (B, Q, N, P, L, G) or None."""
+    """Check the op's tensors: points (B, Q, 3) or (B, Q, P, 3), weights None, (B, Q, N, P, L) or
+    (B, Q, N, P, L, G). The C++ op makes the same checks, in the same order and with the same messages, for a
+    plain CPU call (csrc/feature_sampling_op.cpp); these serve the fake kernels and the reference chain."""
     if not _is_sequence(feats):
         raise TypeError(
             f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
@@ -183,12 +187,12 @@ def check_tensors(
             raise ValueError(f"{name}: expected device {device} like feats, got {t.device}")
 
     points = _tensor("reference_points", reference_points)
-    if points.dim() != 4 or points.shape[0] != B or points.shape[3] != 3:
+    if points.dim() not in (3, 4) or points.shape[0] != B or points.shape[-1] != 3:
         raise ValueError(
             f"reference_points: expected shape (B={B}, Q, 3) or (B={B}, Q, P, 3), got {tuple(points.shape)}"
         )
     same("reference_points", points)
-    Q, P = points.shape[1], points.shape[2]
+    Q, P = points.shape[1], points.shape[2] if points.dim() == 4 else 1
     matrices = _tensor("lidar2img", lidar2img)
     if tuple(matrices.shape) != (B, N, 4, 4):
         raise ValueError(f"lidar2img: expected shape (B={B}, N={N}, 4, 4), got {tuple(matrices.shape)}")
@@ -196,14 +200,27 @@ def check_tensors(
     if weights is not None:
         w = _tensor("weights", weights)
         L = len(feats)
-        if w.dim() != 6 or tuple(w.shape[:5]) != (B, Q, N, P, L) or w.shape[5] < 1:
+        if (
+            w.dim() not in (5, 6)
+            or tuple(w.shape[:5]) != (B, Q, N, P, L)
+            or (w.dim() == 6 and w.shape[5] < 1)
+        ):
             raise ValueError(
                 f"weights: expected shape (B, Q, N, P, L) = {(B, Q, N, P, L)} or (B, Q, N, P, L, G), "
                 f"got {tuple(w.shape)}"
             )
-        if C % w.shape[5] != 0:
-            raise ValueError(f"weights: the group count G={w.shape[5]} must divide the channel count C={C}")
+        G = w.shape[5] if w.dim() == 6 else 1
+        if C % G != 0:
+            raise ValueError(f"weights: the group count G={G} must divide the channel count C={C}")
         same("weights", w)
+
+
+def check_scalars(
+    image_size: Sequence[float], pc_range: Sequence[float] | None, eps: float
+) -> tuple[float, float, tuple[float, ...] | None, float]:
+    """The public scalar arguments as the op takes them: (image_height, image_width, pc_range, eps)."""
+    height, width = _image_size(image_size)
+    return height, width, _pc_range(pc_range), _positive_finite("eps", eps)
 
 
 def normalize(
@@ -215,38 +232,21 @@ def normalize(
     weights: torch.Tensor | None,
     eps: float,
 ) -> SamplingArgs:
-    """Validate the public arguments and bring them into the op's canonical form."""
-    if not _is_sequence(feats):
-        raise TypeError(
-            f"feats: expected a list of L tensors (B, N, C, H_l, W_l), got {type(feats).__name__}"
-        )
-    feats = tuple(feats)
-    points = _tensor("reference_points", reference_points)
-    if points.dim() == 3:
-        points = points.unsqueeze(2)
-    elif points.dim() != 4:
-        raise ValueError(
-            f"reference_points: expected shape (B, Q, 3) or (B, Q, P, 3), got {tuple(reference_points.shape)}"
-        )
-    if weights is not None:
-        w = _tensor("weights", weights)
-        if w.dim() == 5:
-            weights = w.unsqueeze(-1)
-        elif w.dim() != 6:
-            raise ValueError(
-                f"weights: expected None, (B, Q, N, P, L) or (B, Q, N, P, L, G), got shape {tuple(w.shape)}"
-            )
-    check_tensors(feats, points, lidar2img, weights)
-    height, width = _image_size(image_size)
+    """Validate the public arguments and bring them into the canonical form (the reference chain's)."""
+    height, width, pc_range, eps = check_scalars(image_size, pc_range, eps)
+    check_tensors(feats, reference_points, lidar2img, weights)
+    points = reference_points.unsqueeze(2) if reference_points.dim() == 3 else reference_points
+    if weights is not None and weights.dim() == 5:
+        weights = weights.unsqueeze(-1)
     return SamplingArgs(
-        feats=feats,
+        feats=tuple(feats),
         reference_points=points,
         lidar2img=lidar2img,
         image_height=height,
         image_width=width,
-        pc_range=_pc_range(pc_range),
+        pc_range=pc_range,
         weights=weights,
-        eps=_positive_finite("eps", eps),
+        eps=eps,
     )
 
 

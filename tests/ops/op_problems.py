@@ -59,21 +59,16 @@ class Problem:
         }
 
     def raw_args(self) -> tuple:
-        """Positional arguments of ``torch.ops.detr3d_ops.feature_sampling`` (canonical 4-D points, 6-D weights)."""
-        points = self.reference_points
-        if points.dim() == 3:
-            points = points.unsqueeze(2)
-        w = self.weights
-        if w is not None and w.dim() == 5:
-            w = w.unsqueeze(-1)
+        """Positional arguments of ``torch.ops.detr3d_ops.feature_sampling``: the points and weights in the form
+        the problem holds them (the op takes (B, Q, 3) and (B, Q, P, 3) points, 5-D and 6-D weights)."""
         return (
             list(self.feats),
-            points,
+            self.reference_points,
             self.lidar2img,
             float(self.image_size[0]),
             float(self.image_size[1]),
             list(self.pc_range) if self.pc_range is not None else None,
-            w,
+            self.weights,
             float(self.eps),
         )
 

@@ -978,6 +978,55 @@ def test_bad_arguments_raise(case):
         reference.feature_sampling(**kw)
 
 
+@pytest.mark.parametrize("case", list(BAD_ARGS))
+def test_bad_arguments_read_the_same_on_every_path(case, monkeypatch):
+    """A plain CPU call leaves its tensor checks to the C++ op, the reference chain and the fake kernels make
+    them in Python (_validation.check_tensors): the same exception, word for word."""
+    mutate, exc, _ = BAD_ARGS[case]
+    kw = _valid_kwargs()
+    mutate(kw)
+    with pytest.raises(exc) as python_error:
+        reference.feature_sampling(**kw)
+    if detr3d_ops._plain_cpu_call(kw["feats"], kw["reference_points"], kw["lidar2img"], kw["weights"]):
+
+        def python_checks_ran(*args):
+            raise AssertionError("a plain CPU call ran the Python tensor checks")
+
+        monkeypatch.setattr(detr3d_ops._validation, "check_tensors", python_checks_ran)
+    with pytest.raises(exc) as public_error:
+        feature_sampling(**kw)
+    assert str(public_error.value) == str(python_error.value)
+
+
+def test_most_bad_arguments_reach_the_op_checks():
+    """The comparison above means something: most of its cases are plain CPU calls, checked by the C++ op."""
+    plain = 0
+    for mutate, _, _ in BAD_ARGS.values():
+        kw = _valid_kwargs()
+        mutate(kw)
+        plain += detr3d_ops._plain_cpu_call(
+            kw["feats"], kw["reference_points"], kw["lidar2img"], kw["weights"]
+        )
+    assert plain >= 40, plain
+
+
+def test_raw_op_takes_both_point_and_weight_forms():
+    """(B, Q, 3) points and (B, Q, N, P, L) weights are (B, Q, 1, 3) points and (B, Q, N, P, L, 1) weights to
+    the op (the same memory): same outputs, and each gradient comes back in its input's form."""
+    problem = op.random_rig_problem(seed=17, Q=8, C=4, weights="5d", visible=0.7, dtype=F64)
+    feats, points, mats, h, w, pc, weights, eps = problem.raw_args()
+    assert points.dim() == 3 and weights.dim() == 5
+    results = []
+    for p, wt in ((points, weights), (points[:, :, None], weights[..., None])):
+        out, mask = RAW(feats, p, mats, h, w, pc, wt, eps)
+        grad_out = torch.linspace(-1, 1, out.numel(), dtype=F64).reshape(out.shape)
+        grads = RAW_BACKWARD(grad_out, feats, p, mats, h, w, pc, wt, eps, [True] * 4)
+        assert grads[1].shape == p.shape and grads[3].shape == wt.shape
+        results.append((out, mask, *grads[0], grads[1].flatten(), grads[2], grads[3].flatten()))
+    for a, b in zip(*results, strict=True):
+        assert torch.equal(a, b)
+
+
 def _raw_valid():
     problem = op.random_rig_problem(seed=31, B=2, Q=3, P=2, n_cams=2, C=4, weights="6d", G=2, dtype=F64)
     return list(problem.raw_args())
@@ -1007,7 +1056,7 @@ RAW_BAD = {
     "feats_empty_H": (_raw_level(1, lambda f: f[..., :0, :]), ValueError, r"feats\[1\]"),
     "feats_dtype_mix": (_raw_level(1, lambda f: f.float()), TypeError, r"feats\[1\]"),
     "feats_int": (_raw_set(0, lambda a: [f.long() for f in a[0]]), TypeError, r"feats\[0\]"),
-    "points_rank_3": (_raw_set(1, lambda a: a[1][:, :, 0]), ValueError, r"reference_points"),
+    "points_rank_2": (_raw_set(1, lambda a: a[1][:, :, 0, 0]), ValueError, r"reference_points"),
     "points_rank_5": (_raw_set(1, lambda a: a[1][None]), ValueError, r"reference_points"),
     "points_last_dim": (_raw_set(1, lambda a: a[1][..., :2]), ValueError, r"reference_points"),
     "points_B": (_raw_set(1, lambda a: a[1][:1]), ValueError, r"reference_points"),
@@ -1016,7 +1065,7 @@ RAW_BAD = {
     "lidar2img_N": (_raw_set(2, lambda a: a[2][:, :1]), ValueError, r"lidar2img"),
     "lidar2img_rank": (_raw_set(2, lambda a: a[2][0]), ValueError, r"lidar2img"),
     "lidar2img_dtype": (_raw_set(2, lambda a: a[2].float()), TypeError, r"lidar2img"),
-    "weights_5d": (_raw_set(6, lambda a: a[6][..., 0]), ValueError, r"weights"),
+    "weights_rank_4": (_raw_set(6, lambda a: a[6][..., 0, 0]), ValueError, r"weights"),
     "weights_G3": (_raw_set(6, lambda a: a[6][..., :1].expand(*a[6].shape[:5], 3)), ValueError, r"weights"),
     "weights_G0": (_raw_set(6, lambda a: a[6][..., :0]), ValueError, r"weights"),
     "weights_L": (_raw_set(6, lambda a: a[6][:, :, :, :, :1]), ValueError, r"weights"),

@@ -48,7 +48,18 @@ inline T floor_of(T v) {
   return t == v ? v : t;  // v itself when it is an integer (keeps -0.0)
 }
 
-// The footprint of the sample at pixel coordinates (ix, iy) (pixel centres at integers) on map `m`.
+// Bit k set when corner k of the footprint whose top-left pixel is (x0, y0) lies inside map m: corners
+// (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1).
+template <typename Map>
+inline unsigned corners_inside(int64_t x0, int64_t y0, const Map& m) {
+  const bool x0_in = x0 >= 0 && x0 < m.W, x1_in = x0 + 1 >= 0 && x0 + 1 < m.W;
+  const bool y0_in = y0 >= 0 && y0 < m.H, y1_in = y0 + 1 >= 0 && y0 + 1 < m.H;
+  return (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
+         (y1_in && x1_in ? 8u : 0u);
+}
+
+// The footprint of the sample at pixel coordinates (ix, iy) (pixel centres at integers) on map `m`, in the
+// arithmetic of the forward's `bilinear_footprints` (channel_loops.h).
 template <typename T, typename Map>
 inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
   const T fx = floor_of(ix), fy = floor_of(iy);
@@ -65,10 +76,7 @@ inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
   t.w[1] = t.xw * t.ys;
   t.w[2] = t.xe * t.yn;
   t.w[3] = t.xw * t.yn;
-  const bool x0_in = t.x0 >= 0 && t.x0 < m.W, x1_in = t.x0 + 1 >= 0 && t.x0 + 1 < m.W;
-  const bool y0_in = t.y0 >= 0 && t.y0 < m.H, y1_in = t.y0 + 1 >= 0 && t.y0 + 1 < m.H;
-  t.inside = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
-             (y1_in && x1_in ? 8u : 0u);
+  t.inside = corners_inside(t.x0, t.y0, m);
   t.offset = t.y0 * m.sY + t.x0 * m.sX;
   return t;
 }
@@ -94,12 +102,20 @@ struct TapVectors {
   const T* t[4];
 };
 
+// The C-vectors of the corners of the footprint with top-left pixel (x0, y0) on `map`.
+template <typename T, typename Map>
+inline TapVectors<T> corner_vectors(const T* map, int64_t x0, int64_t y0, unsigned inside, const Map& m,
+                                    const T* zeros) {
+  const int64_t offset = y0 * m.sY + x0 * m.sX;
+  const int64_t o[4] = {offset, offset + m.sX, offset + m.sY, offset + m.sY + m.sX};
+  TapVectors<T> v;
+  for (int k = 0; k < 4; ++k) v.t[k] = (inside >> k) & 1u ? map + o[k] : zeros;
+  return v;
+}
+
 template <typename T, typename Map>
 inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, const T* zeros) {
-  const int64_t o[4] = {tap.offset, tap.offset + m.sX, tap.offset + m.sY, tap.offset + m.sY + m.sX};
-  TapVectors<T> v;
-  for (int k = 0; k < 4; ++k) v.t[k] = (tap.inside >> k) & 1u ? map + o[k] : zeros;
-  return v;
+  return corner_vectors(map, tap.x0, tap.y0, tap.inside, m, zeros);
 }
 
 // The taps of a block of consecutive output rows, listed by a kernel for sum_rows: each tap's four C-vectors
@@ -107,26 +123,24 @@ inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, 
 template <typename T>
 struct RowBlock {
   std::vector<TapVectors<T>> vectors;
-  std::vector<T> weights;        // G * 4 per tap
+  std::vector<T> weights;        // G * 4 per tap, for the first vectors.size() taps (it only grows)
   std::vector<size_t> row_end;   // per row: one past its last tap
   std::vector<T> divisors;       // per row: its sum is divided by it (the masked average's count of samples)
 
   void clear() {
     vectors.clear();
-    weights.clear();
     row_end.clear();
     divisors.clear();
   }
 
-  // Tap t of `map` in the current row, weighted coefficient[g] * t.w[j] in group g.
-  template <typename Map>
-  void add(const T* map, const Tap<T>& t, const Map& m, const T* zeros, const T* coefficient, int64_t G) {
-    vectors.push_back(tap_vectors(map, t, m, zeros));
-    const size_t first = weights.size();
-    weights.resize(first + G * 4);
+  // A tap of the current row: its four C-vectors, weighted coefficient[g] * bilinear[j] in group g.
+  void add(const TapVectors<T>& v, const T* bilinear, const T* coefficient, int64_t G) {
+    const size_t first = vectors.size() * G * 4;
+    vectors.push_back(v);
+    if (weights.size() < first + G * 4) weights.resize(std::max(2 * weights.size(), first + G * 4));
     T* w = weights.data() + first;
     for (int64_t g = 0; g < G; ++g) {
-      for (int j = 0; j < 4; ++j) w[g * 4 + j] = coefficient[g] * t.w[j];
+      for (int j = 0; j < 4; ++j) w[g * 4 + j] = coefficient[g] * bilinear[j];
     }
   }
 

@@ -1,10 +1,12 @@
 // Vectorised inner loops over channels shared by the CPU kernels (feature_sampling_kernel.cpp,
 // deformable_aggregation_kernel.cpp): a tap's four C-vectors accumulated (while the next tap's are
-// prefetched), one C-vector scattered, and the fixed-lane dot products of the backward, one copy per ISA
-// (cpu_isa.h picks one at run time).
+// prefetched), one C-vector scattered, and the fixed-lane dot products of the backward; plus the forward's
+// loop over samples that turns grid coordinates into bilinear footprints. One copy per ISA (cpu_isa.h picks
+// one at run time); each gives the same bits.
 // Internal linkage: every kernel file gets its own copies.
 #pragma once
 
+#include <cmath>
 #include <cstdint>
 
 #include "cpu_isa.h"
@@ -71,6 +73,25 @@ constexpr int64_t kLineElements = 64 / sizeof(T);  // elements per 64-byte cache
     out[0] = rs;                                                                                             \
     out[1] = rx;                                                                                             \
     out[2] = ry;                                                                                             \
+  }                                                                                                          \
+  /* grid_sample's footprints (bilinear, zeros, align_corners=False) of n samples at grid coordinates        \
+     (gx, gy) on a map of half-sizes (W / 2, H / 2): the floors fx, fy of the pixel coordinates              \
+     ix = (gx + 1) W / 2 - 1 / 2 (one fused multiply-add, as PyTorch's vectorised kernel rounds it) and iy,  \
+     and the weights w[4 i + k] of corner k, in bilinear_tap's arithmetic. The AVX variants have std::fma    \
+     and std::floor as instructions; the default one calls libm for them. */                                 \
+  TARGET void bilinear_footprints(const T* __restrict gx, const T* __restrict gy, int64_t n, T half_w,       \
+                                  T half_h, T* __restrict fx, T* __restrict fy, T* __restrict w) {            \
+    for (int64_t i = 0; i < n; ++i) {                                                                        \
+      const T ix = std::fma(gx[i] + T(1), half_w, T(-0.5)), iy = std::fma(gy[i] + T(1), half_h, T(-0.5));   \
+      const T x = std::floor(ix), y = std::floor(iy);                                                        \
+      const T xw = ix - x, xe = (x + T(1)) - ix, yn = iy - y, ys = (y + T(1)) - iy;                          \
+      fx[i] = x;                                                                                             \
+      fy[i] = y;                                                                                             \
+      w[4 * i] = xe * ys;                                                                                    \
+      w[4 * i + 1] = xw * ys;                                                                                \
+      w[4 * i + 2] = xe * yn;                                                                                \
+      w[4 * i + 3] = xw * yn;                                                                                \
+    }                                                                                                        \
   }
 
 #define DETR3D_DEFINE_ISA_LOOPS(ISA, TARGET) \
@@ -87,11 +108,12 @@ struct ChannelLoops {
   void (*accumulate_taps)(T*, const T*, const T*, const T*, const T*, const T*, int64_t, const T* const*);
   void (*scatter_tap)(T*, const T*, T, int64_t);
   void (*tap_dots)(const T*, const T*, const T*, const T*, const T*, T, T, T, T, T, T, T, T, int64_t, T*);
+  void (*bilinear_footprints)(const T*, const T*, int64_t, T, T, T*, T*, T*);
 };
 
 template <typename T>
 const ChannelLoops<T>& channel_loops() {
-#define DETR3D_ISA_LOOPS_ENTRY(ISA, TARGET) ChannelLoops<T>{&ISA::accumulate_taps, &ISA::scatter_tap, &ISA::tap_dots},
+#define DETR3D_ISA_LOOPS_ENTRY(ISA, TARGET) ChannelLoops<T>{&ISA::accumulate_taps, &ISA::scatter_tap, &ISA::tap_dots, &ISA::bilinear_footprints},
   static constexpr ChannelLoops<T> variants[] = {DETR3D_FOR_EACH_ISA(DETR3D_ISA_LOOPS_ENTRY)};
 #undef DETR3D_ISA_LOOPS_ENTRY
   static const ChannelLoops<T>& active = variants[static_cast<int>(active_isa())];
@@ -113,6 +135,11 @@ template <typename T>
 inline void tap_dots(const T* go, const T* t0, const T* t1, const T* t2, const T* t3, T w0, T w1, T w2, T w3, T xw,
                      T xe, T yn, T ys, int64_t n, T* out) {
   channel_loops<T>().tap_dots(go, t0, t1, t2, t3, w0, w1, w2, w3, xw, xe, yn, ys, n, out);
+}
+
+template <typename T>
+inline void bilinear_footprints(const T* gx, const T* gy, int64_t n, T half_w, T half_h, T* fx, T* fy, T* w) {
+  channel_loops<T>().bilinear_footprints(gx, gy, n, half_w, half_h, fx, fy, w);
 }
 
 }  // namespace

@@ -66,7 +66,8 @@ void forward_rows(const AggregationProblem& pr, const std::vector<Map>& maps, T*
           if (!location_valid(loc)) continue;
           for (int64_t l = 0; l < L; ++l) {
             const Map& m = maps[(pn % N) * L + l];
-            block.add(batch_feats + m.base, location_tap(loc, pn, 0, m), m, zeros, weights + (pn * L + l) * G, G);
+            const Tap<T> tap = location_tap(loc, pn, 0, m);
+            block.add(tap_vectors(batch_feats + m.base, tap, m, zeros), tap.w, weights + (pn * L + l) * G, G);
           }
         }
         block.end_row(T(1));

@@ -413,7 +413,8 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
 }
 
 // Channels-last forward in one pass: a task owns output rows (b, q), projects their points a block of rows at a
-// time (writing their mask) and sums their taps with sum_rows, in (camera, point, level) order.
+// time (writing their mask), turns the valid projections into footprints level by level (bilinear_footprints)
+// and sums their taps with sum_rows, in (camera, point, level) order.
 template <typename T>
 void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& levels, bool* mask, T* out) {
   const int64_t N = pr.N, P = pr.P, L = pr.L, G = pr.G;
@@ -426,22 +427,40 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     std::vector<Entry<T>> entries;
     std::vector<size_t> row_end;
+    std::vector<T> gx, gy, fx, fy, bilinear;  // per entry; fx, fy and (x 4) bilinear per level and entry
     const auto fill_block = [&](int64_t b0, int64_t b1, RowBlock<T>& block, const T* zeros) {
       entries.clear();
       projector.project_rows(b0, b1, mask, entries, row_end);
-      size_t e = 0;
+      const int64_t E = static_cast<int64_t>(entries.size());
+      gx.resize(E);
+      gy.resize(E);
+      for (int64_t e = 0; e < E; ++e) {
+        gx[e] = entries[e].gx;
+        gy[e] = entries[e].gy;
+      }
+      fx.resize(L * E);
+      fy.resize(L * E);
+      bilinear.resize(L * E * 4);
+      for (int64_t l = 0; l < L; ++l) {  // make_tap's footprints, a level at a time in the active ISA's loop
+        bilinear_footprints(gx.data(), gy.data(), E, static_cast<T>(levels[l].W) / T(2),
+                            static_cast<T>(levels[l].H) / T(2), fx.data() + l * E, fy.data() + l * E,
+                            bilinear.data() + l * E * 4);
+      }
+      int64_t e = 0;
       for (int64_t row = b0; row < b1; ++row) {
-        const size_t first = e;
-        for (; e < row_end[row - b0]; ++e) {
+        const int64_t first = e;
+        for (; e < static_cast<int64_t>(row_end[row - b0]); ++e) {
           const Entry<T>& en = entries[e];
           const T* coefficient = weights == nullptr ? &one : weights + ((row * N + en.n) * P + en.p) * L * G;
           for (int64_t l = 0; l < L; ++l) {
             const Level& lv = levels[l];
-            block.add(data[l] + en.b * lv.sB + en.n * lv.sN, make_tap(en, 0, lv), lv, zeros,
-                      coefficient + l * level_stride, G);
+            const int64_t x0 = static_cast<int64_t>(fx[l * E + e]), y0 = static_cast<int64_t>(fy[l * E + e]);
+            block.add(corner_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, x0, y0, corners_inside(x0, y0, lv), lv,
+                                     zeros),
+                      bilinear.data() + (l * E + e) * 4, coefficient + l * level_stride, G);
           }
         }
-        block.end_row(weights == nullptr ? average_divisor<T>(static_cast<int64_t>(e - first), L) : T(1));
+        block.end_row(weights == nullptr ? average_divisor<T>(e - first, L) : T(1));
       }
     };
     sum_rows(begin, end, pr.C, G, out, fill_block);

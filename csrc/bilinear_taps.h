@@ -102,11 +102,10 @@ struct TapVectors {
   const T* t[4];
 };
 
-// The C-vectors of the corners of the footprint with top-left pixel (x0, y0) on `map`.
+// The C-vectors of the corners of a footprint whose top-left corner is element `offset` of `map`; corners
+// outside (bit k of `inside` clear) point at zeros.
 template <typename T, typename Map>
-inline TapVectors<T> corner_vectors(const T* map, int64_t x0, int64_t y0, unsigned inside, const Map& m,
-                                    const T* zeros) {
-  const int64_t offset = y0 * m.sY + x0 * m.sX;
+inline TapVectors<T> corner_vectors(const T* map, int64_t offset, unsigned inside, const Map& m, const T* zeros) {
   const int64_t o[4] = {offset, offset + m.sX, offset + m.sY, offset + m.sY + m.sX};
   TapVectors<T> v;
   for (int k = 0; k < 4; ++k) v.t[k] = (inside >> k) & 1u ? map + o[k] : zeros;
@@ -115,7 +114,7 @@ inline TapVectors<T> corner_vectors(const T* map, int64_t x0, int64_t y0, unsign
 
 template <typename T, typename Map>
 inline TapVectors<T> tap_vectors(const T* map, const Tap<T>& tap, const Map& m, const T* zeros) {
-  return corner_vectors(map, tap.x0, tap.y0, tap.inside, m, zeros);
+  return corner_vectors(map, tap.offset, tap.inside, m, zeros);
 }
 
 // The taps of a block of consecutive output rows, listed by a kernel for sum_rows: each tap's four C-vectors

@@ -75,18 +75,25 @@ constexpr int64_t kLineElements = 64 / sizeof(T);  // elements per 64-byte cache
     out[2] = ry;                                                                                             \
   }                                                                                                          \
   /* grid_sample's footprints (bilinear, zeros, align_corners=False) of n samples at grid coordinates        \
-     (gx, gy) on a map of half-sizes (W / 2, H / 2): the floors fx, fy of the pixel coordinates              \
-     ix = (gx + 1) W / 2 - 1 / 2 (one fused multiply-add, as PyTorch's vectorised kernel rounds it) and iy,  \
-     and the weights w[4 i + k] of corner k, in bilinear_tap's arithmetic. The AVX variants have std::fma    \
-     and std::floor as instructions; the default one calls libm for them. */                                 \
-  TARGET void bilinear_footprints(const T* __restrict gx, const T* __restrict gy, int64_t n, T half_w,       \
-                                  T half_h, T* __restrict fx, T* __restrict fy, T* __restrict w) {            \
+     (gx, gy) on a W x H map with row and pixel strides sY, sX: the element offset of the top-left corner    \
+     (x0, y0) = floor(ix, iy), with ix = (gx + 1) W / 2 - 1 / 2 (one fused multiply-add, as PyTorch's        \
+     vectorised kernel rounds it), which corners lie inside (corners_inside) and the weights w[4 i + k] of   \
+     corner k, in bilinear_tap's arithmetic. The AVX variants have std::fma and std::floor as instructions;  \
+     the default one calls libm for them. */                                                                 \
+  TARGET void bilinear_footprints(const T* __restrict gx, const T* __restrict gy, int64_t n, int64_t W,       \
+                                  int64_t H, int64_t sY, int64_t sX, int64_t* __restrict offset,              \
+                                  unsigned* __restrict inside, T* __restrict w) {                             \
+    const T half_w = static_cast<T>(W) / T(2), half_h = static_cast<T>(H) / T(2);                            \
     for (int64_t i = 0; i < n; ++i) {                                                                        \
       const T ix = std::fma(gx[i] + T(1), half_w, T(-0.5)), iy = std::fma(gy[i] + T(1), half_h, T(-0.5));   \
       const T x = std::floor(ix), y = std::floor(iy);                                                        \
       const T xw = ix - x, xe = (x + T(1)) - ix, yn = iy - y, ys = (y + T(1)) - iy;                          \
-      fx[i] = x;                                                                                             \
-      fy[i] = y;                                                                                             \
+      const int64_t x0 = static_cast<int64_t>(x), y0 = static_cast<int64_t>(y);                              \
+      const bool x0_in = x0 >= 0 && x0 < W, x1_in = x0 + 1 >= 0 && x0 + 1 < W;                               \
+      const bool y0_in = y0 >= 0 && y0 < H, y1_in = y0 + 1 >= 0 && y0 + 1 < H;                               \
+      offset[i] = y0 * sY + x0 * sX;                                                                         \
+      inside[i] = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |     \
+                  (y1_in && x1_in ? 8u : 0u);                                                                \
       w[4 * i] = xe * ys;                                                                                    \
       w[4 * i + 1] = xw * ys;                                                                                \
       w[4 * i + 2] = xe * yn;                                                                                \
@@ -108,7 +115,7 @@ struct ChannelLoops {
   void (*accumulate_taps)(T*, const T*, const T*, const T*, const T*, const T*, int64_t, const T* const*);
   void (*scatter_tap)(T*, const T*, T, int64_t);
   void (*tap_dots)(const T*, const T*, const T*, const T*, const T*, T, T, T, T, T, T, T, T, int64_t, T*);
-  void (*bilinear_footprints)(const T*, const T*, int64_t, T, T, T*, T*, T*);
+  void (*bilinear_footprints)(const T*, const T*, int64_t, int64_t, int64_t, int64_t, int64_t, int64_t*, unsigned*, T*);
 };
 
 template <typename T>
@@ -138,8 +145,9 @@ inline void tap_dots(const T* go, const T* t0, const T* t1, const T* t2, const T
 }
 
 template <typename T>
-inline void bilinear_footprints(const T* gx, const T* gy, int64_t n, T half_w, T half_h, T* fx, T* fy, T* w) {
-  channel_loops<T>().bilinear_footprints(gx, gy, n, half_w, half_h, fx, fy, w);
+inline void bilinear_footprints(const T* gx, const T* gy, int64_t n, int64_t W, int64_t H, int64_t sY, int64_t sX,
+                                int64_t* offset, unsigned* inside, T* w) {
+  channel_loops<T>().bilinear_footprints(gx, gy, n, W, H, sY, sX, offset, inside, w);
 }
 
 }  // namespace

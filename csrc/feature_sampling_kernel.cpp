@@ -174,20 +174,30 @@ class Projector {
     for (int64_t bn = 0; bn < pr.B * pr.N; ++bn) matrix_ok_.push_back(matrix_finite(matrices_ + bn * 16));
   }
 
+  // Working memory of project_rows, for a caller that projects block after block.
+  struct Scratch {
+    std::vector<T> buffer;
+    std::vector<int32_t> ok;
+    std::vector<ProjectedPoints<T>> cams;
+  };
+
   // Projects the N * P points of every row in [begin, end) (row = b * Q + q): writes their mask (when given)
   // and appends their valid projections to `entries` in (row, n, p) order; row_end[row - begin] is where the
   // row's entries end. Rows go a block at a time, camera by camera.
   void project_rows(int64_t begin, int64_t end, bool* mask, std::vector<Entry<T>>& entries,
-                    std::vector<size_t>& row_end) const {
+                    std::vector<size_t>& row_end, Scratch& scratch) const {
     constexpr int64_t kRows = 64;
-    const int64_t N = N_, P = P_;
-    std::vector<T> buffer((3 + 5 * N) * kRows * P);
-    std::vector<int32_t> ok(N * kRows * P);
-    std::vector<ProjectedPoints<T>> cams(N);
+    const int64_t N = N_, P = P_, rows = std::min(kRows, end - begin);
+    if (scratch.buffer.size() < static_cast<size_t>((3 + 5 * N) * rows * P)) {
+      scratch.buffer.resize((3 + 5 * N) * rows * P);
+      scratch.ok.resize(N * rows * P);
+    }
+    scratch.cams.resize(N);
+    std::vector<ProjectedPoints<T>>& cams = scratch.cams;
     row_end.resize(end - begin);
     for (int64_t r0 = begin; r0 < end;) {
       const int64_t b = r0 / Q_, r1 = std::min({end, (b + 1) * Q_, r0 + kRows}), n = (r1 - r0) * P;
-      T* x = buffer.data();  // the metric points, after pc_range's denormalisation
+      T* x = scratch.buffer.data();  // the metric points, after pc_range's denormalisation
       T* y = x + n;
       T* z = y + n;
       for (int64_t i = 0; i < n; ++i) {
@@ -198,13 +208,13 @@ class Projector {
       }
       for (int64_t c = 0; c < N; ++c) {
         T* f = z + n + c * 5 * n;
-        const ProjectedPoints<T> pc{f, f + n, f + 2 * n, f + 3 * n, f + 4 * n, ok.data() + c * n};
+        const ProjectedPoints<T> pc{f, f + n, f + 2 * n, f + 3 * n, f + 4 * n, scratch.ok.data() + c * n};
         project_points(matrices_ + (b * N + c) * 16, matrix_ok_[b * N + c] != 0, x, y, z, n, cam_, pc.u, pc.v,
                        pc.depth, pc.gx, pc.gy, pc.ok);
         cams[c] = pc;
       }
       for (int64_t row = r0; row < r1; ++row) {
-        const int64_t q = row % Q_;
+        const int64_t q = row - b * Q_;
         for (int64_t c = 0; c < N; ++c) {
           const ProjectedPoints<T>& pc = cams[c];
           for (int64_t p = 0; p < P; ++p) {
@@ -236,7 +246,8 @@ template <typename T>
 void project_entries(const SamplingProblem& pr, bool* mask, Geometry<T>& geo) {
   const int64_t rows = pr.B * pr.Q;
   std::vector<size_t> row_end;
-  Projector<T>(pr).project_rows(0, rows, mask, geo.entries, row_end);
+  typename Projector<T>::Scratch scratch;
+  Projector<T>(pr).project_rows(0, rows, mask, geo.entries, row_end, scratch);
   geo.row_start.assign(rows + 1, 0);
   geo.row_denominator.assign(rows, T(1));
   for (int64_t row = 0; row < rows; ++row) {
@@ -427,10 +438,13 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     std::vector<Entry<T>> entries;
     std::vector<size_t> row_end;
-    std::vector<T> gx, gy, fx, fy, bilinear;  // per entry; fx, fy and (x 4) bilinear per level and entry
+    typename Projector<T>::Scratch scratch;
+    std::vector<T> gx, gy, bilinear;  // per entry; bilinear: 4 per level and entry
+    std::vector<int64_t> offset;       // per level and entry
+    std::vector<unsigned> inside;      // per level and entry
     const auto fill_block = [&](int64_t b0, int64_t b1, RowBlock<T>& block, const T* zeros) {
       entries.clear();
-      projector.project_rows(b0, b1, mask, entries, row_end);
+      projector.project_rows(b0, b1, mask, entries, row_end, scratch);
       const int64_t E = static_cast<int64_t>(entries.size());
       gx.resize(E);
       gy.resize(E);
@@ -438,14 +452,17 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
         gx[e] = entries[e].gx;
         gy[e] = entries[e].gy;
       }
-      fx.resize(L * E);
-      fy.resize(L * E);
+      offset.resize(L * E);
+      inside.resize(L * E);
       bilinear.resize(L * E * 4);
       for (int64_t l = 0; l < L; ++l) {  // make_tap's footprints, a level at a time in the active ISA's loop
-        bilinear_footprints(gx.data(), gy.data(), E, static_cast<T>(levels[l].W) / T(2),
-                            static_cast<T>(levels[l].H) / T(2), fx.data() + l * E, fy.data() + l * E,
-                            bilinear.data() + l * E * 4);
+        const Level& lv = levels[l];
+        bilinear_footprints(gx.data(), gy.data(), E, lv.W, lv.H, lv.sY, lv.sX, offset.data() + l * E,
+                            inside.data() + l * E, bilinear.data() + l * E * 4);
       }
+      const int64_t* offsets = offset.data();
+      const unsigned* insides = inside.data();
+      const T* bilinears = bilinear.data();
       int64_t e = 0;
       for (int64_t row = b0; row < b1; ++row) {
         const int64_t first = e;
@@ -454,10 +471,9 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
           const T* coefficient = weights == nullptr ? &one : weights + ((row * N + en.n) * P + en.p) * L * G;
           for (int64_t l = 0; l < L; ++l) {
             const Level& lv = levels[l];
-            const int64_t x0 = static_cast<int64_t>(fx[l * E + e]), y0 = static_cast<int64_t>(fy[l * E + e]);
-            block.add(corner_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, x0, y0, corners_inside(x0, y0, lv), lv,
-                                     zeros),
-                      bilinear.data() + (l * E + e) * 4, coefficient + l * level_stride, G);
+            const int64_t k = l * E + e;
+            block.add(corner_vectors(data[l] + en.b * lv.sB + en.n * lv.sN, offsets[k], insides[k], lv, zeros),
+                      bilinears + k * 4, coefficient + l * level_stride, G);
           }
         }
         block.end_row(weights == nullptr ? average_divisor<T>(e - first, L) : T(1));

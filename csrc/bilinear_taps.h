@@ -48,16 +48,6 @@ inline T floor_of(T v) {
   return t == v ? v : t;  // v itself when it is an integer (keeps -0.0)
 }
 
-// Bit k set when corner k of the footprint whose top-left pixel is (x0, y0) lies inside map m: corners
-// (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1).
-template <typename Map>
-inline unsigned corners_inside(int64_t x0, int64_t y0, const Map& m) {
-  const bool x0_in = x0 >= 0 && x0 < m.W, x1_in = x0 + 1 >= 0 && x0 + 1 < m.W;
-  const bool y0_in = y0 >= 0 && y0 < m.H, y1_in = y0 + 1 >= 0 && y0 + 1 < m.H;
-  return (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
-         (y1_in && x1_in ? 8u : 0u);
-}
-
 // The footprint of the sample at pixel coordinates (ix, iy) (pixel centres at integers) on map `m`, in the
 // arithmetic of the forward's `bilinear_footprints` (channel_loops.h).
 template <typename T, typename Map>
@@ -72,11 +62,8 @@ inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
   t.xe = (fx + T(1)) - ix;
   t.yn = iy - fy;
   t.ys = (fy + T(1)) - iy;
-  t.w[0] = t.xe * t.ys;
-  t.w[1] = t.xw * t.ys;
-  t.w[2] = t.xe * t.yn;
-  t.w[3] = t.xw * t.yn;
-  t.inside = corners_inside(t.x0, t.y0, m);
+  corner_weights(t.xw, t.xe, t.yn, t.ys, t.w);
+  t.inside = corners_inside(t.x0, t.y0, m.W, m.H);
   t.offset = t.y0 * m.sY + t.x0 * m.sX;
   return t;
 }

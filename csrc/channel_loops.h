@@ -22,6 +22,33 @@ constexpr int64_t kLanes = 16;  // fixed lane count of the channel reductions: s
 template <typename T>
 constexpr int64_t kLineElements = 64 / sizeof(T);  // elements per 64-byte cache line
 
+// A bilinear footprint's corners, in the order (y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1): bit k
+// set when corner k of the footprint with top-left pixel (x0, y0) lies inside a W x H map, and the weights of
+// a sample at fractions xw = ix - x0, xe = x0 + 1 - ix, yn = iy - y0, ys = y0 + 1 - iy. Shared by
+// bilinear_tap (bilinear_taps.h) and bilinear_footprints below.
+inline unsigned corners_inside(int64_t x0, int64_t y0, int64_t W, int64_t H) {
+  const bool x0_in = x0 >= 0 && x0 < W, x1_in = x0 + 1 >= 0 && x0 + 1 < W;
+  const bool y0_in = y0 >= 0 && y0 < H, y1_in = y0 + 1 >= 0 && y0 + 1 < H;
+  return (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |
+         (y1_in && x1_in ? 8u : 0u);
+}
+
+// grid_sample's pixel coordinate (bilinear, align_corners=False) of grid coordinate g on an axis of `half`
+// = size / 2 pixels: (g + 1) size / 2 - 1 / 2, rounded as PyTorch's vectorised CPU kernel rounds it (one fused
+// multiply-add), so that both pick the same taps and weights.
+template <typename T>
+inline T grid_to_pixel(T g, T half) {
+  return std::fma(g + T(1), half, T(-0.5));
+}
+
+template <typename T>
+inline void corner_weights(T xw, T xe, T yn, T ys, T* w) {
+  w[0] = xe * ys;
+  w[1] = xw * ys;
+  w[2] = xe * yn;
+  w[3] = xw * yn;
+}
+
 #define DETR3D_DEFINE_CHANNEL_LOOPS(T, TARGET)                                                               \
   /* acc[c] += t0[c] w0 + t1[c] w1 + t2[c] w2 + t3[c] w3, prefetching ahead[k][0, n) line by line */        \
   TARGET void accumulate_taps(T* __restrict acc, const T* __restrict t0, const T* __restrict t1,           \
@@ -77,27 +104,21 @@ constexpr int64_t kLineElements = 64 / sizeof(T);  // elements per 64-byte cache
   /* grid_sample's footprints (bilinear, zeros, align_corners=False) of n samples at grid coordinates        \
      (gx, gy) on a W x H map with row and pixel strides sY, sX: the element offset of the top-left corner    \
      (x0, y0) = floor(ix, iy), with ix = (gx + 1) W / 2 - 1 / 2 (one fused multiply-add, as PyTorch's        \
-     vectorised kernel rounds it), which corners lie inside (corners_inside) and the weights w[4 i + k] of   \
-     corner k, in bilinear_tap's arithmetic. The AVX variants have std::fma and std::floor as instructions;  \
-     the default one calls libm for them. */                                                                 \
+     vectorised kernel rounds it), which corners lie inside and the weights w[4 i + k] of corner k, in       \
+     bilinear_tap's arithmetic. The AVX variants have std::fma and std::floor as instructions; the default    \
+     one calls libm for them. */                                                                             \
   TARGET void bilinear_footprints(const T* __restrict gx, const T* __restrict gy, int64_t n, int64_t W,       \
                                   int64_t H, int64_t sY, int64_t sX, int64_t* __restrict offset,              \
                                   unsigned* __restrict inside, T* __restrict w) {                             \
     const T half_w = static_cast<T>(W) / T(2), half_h = static_cast<T>(H) / T(2);                            \
     for (int64_t i = 0; i < n; ++i) {                                                                        \
-      const T ix = std::fma(gx[i] + T(1), half_w, T(-0.5)), iy = std::fma(gy[i] + T(1), half_h, T(-0.5));   \
+      const T ix = grid_to_pixel(gx[i], half_w), iy = grid_to_pixel(gy[i], half_h);                          \
       const T x = std::floor(ix), y = std::floor(iy);                                                        \
       const T xw = ix - x, xe = (x + T(1)) - ix, yn = iy - y, ys = (y + T(1)) - iy;                          \
       const int64_t x0 = static_cast<int64_t>(x), y0 = static_cast<int64_t>(y);                              \
-      const bool x0_in = x0 >= 0 && x0 < W, x1_in = x0 + 1 >= 0 && x0 + 1 < W;                               \
-      const bool y0_in = y0 >= 0 && y0 < H, y1_in = y0 + 1 >= 0 && y0 + 1 < H;                               \
       offset[i] = y0 * sY + x0 * sX;                                                                         \
-      inside[i] = (y0_in && x0_in ? 1u : 0u) | (y0_in && x1_in ? 2u : 0u) | (y1_in && x0_in ? 4u : 0u) |     \
-                  (y1_in && x1_in ? 8u : 0u);                                                                \
-      w[4 * i] = xe * ys;                                                                                    \
-      w[4 * i + 1] = xw * ys;                                                                                \
-      w[4 * i + 2] = xe * yn;                                                                                \
-      w[4 * i + 3] = xw * yn;                                                                                \
+      inside[i] = corners_inside(x0, y0, W, H);                                                              \
+      corner_weights(xw, xe, yn, ys, w + 4 * i);                                                             \
     }                                                                                                        \
   }
 

@@ -72,10 +72,8 @@ bool is_channels_last(const SamplingProblem& pr) {
 
 template <typename T>
 Tap<T> make_tap(const Entry<T>& e, int64_t index, const Level& lv) {
-  // grid_sample (bilinear, zeros, align_corners=False): ix = ((gx + 1) W - 1) / 2, rounded as PyTorch's
-  // vectorised CPU kernel rounds it (one fused multiply-add), so that both pick the same taps and weights.
-  const T ix = std::fma(e.gx + T(1), static_cast<T>(lv.W) / T(2), T(-0.5));
-  const T iy = std::fma(e.gy + T(1), static_cast<T>(lv.H) / T(2), T(-0.5));
+  const T ix = grid_to_pixel(e.gx, static_cast<T>(lv.W) / T(2));
+  const T iy = grid_to_pixel(e.gy, static_cast<T>(lv.H) / T(2));
   return bilinear_tap(ix, iy, index, e.q, lv);
 }
 

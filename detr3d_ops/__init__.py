@@ -79,8 +79,8 @@ def feature_sampling(
 
 def _plain_cpu_call(feats: object, reference_points: object, lidar2img: object, weights: object) -> bool:
     """A list of CPU tensors and CPU tensors, outside CPU autocast, where the op has kernels: the call the op
-    takes as it is, its own checks then covering the tensors. Everything else (SharedFeatures, autocast, other devices, arguments of
-    the wrong type) goes through `normalize`'s checks first."""
+    takes as it is, its own checks then covering the tensors. Everything else (SharedFeatures, autocast,
+    other devices, arguments of the wrong type) goes through `normalize`'s checks first."""
     return (
         isinstance(feats, list | tuple)
         and len(feats) > 0

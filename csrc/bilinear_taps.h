@@ -39,8 +39,9 @@ struct Tap {  // footprint of one entry on one level
 };
 
 // std::floor(v) for |v| < 2^62, every value the callers pass (their coordinates lie within (-1, W) and (-1, H)):
-// a truncation, corrected for negative non-integers. The baseline x86-64 build has no rounding instruction,
-// and std::floor's portable sequence was the costliest step of listing the forward's taps.
+// a truncation, corrected for negative non-integers. bilinear_tap (the backward's and Sparse4D's taps) is
+// baseline x86-64 code, which has no rounding instruction; std::floor's portable sequence there was the
+// costliest step of listing taps. (The forward's per-ISA bilinear_footprints uses std::floor: the same values.)
 template <typename T>
 inline T floor_of(T v) {
   const T t = static_cast<T>(static_cast<int64_t>(v));

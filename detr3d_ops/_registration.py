@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from detr3d_ops import _C  # noqa: F401  (loads the library that defines the ops)
-from detr3d_ops._validation import OpArgs, check_tensors
+from detr3d_ops._validation import OpArgs, check_tensors, points_per_query
 
 _forward = torch.ops.detr3d_ops.feature_sampling.default
 _backward = torch.ops.detr3d_ops.feature_sampling_backward.default
@@ -19,8 +19,8 @@ def _check(args: OpArgs) -> None:
 def _feature_sampling_fake(*inputs):
     args = OpArgs(*inputs)
     _check(args)
-    points = args.reference_points
-    B, Q, P = points.shape[0], points.shape[1], points.shape[2] if points.dim() == 4 else 1
+    B, Q = args.reference_points.shape[:2]
+    P = points_per_query(args.reference_points)
     N, C = args.feats[0].shape[1], args.feats[0].shape[2]
     out = args.reference_points.new_empty((B, Q, C))
     mask = args.reference_points.new_empty((B, Q, N, P), dtype=torch.bool)

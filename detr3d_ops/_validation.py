@@ -143,6 +143,11 @@ def _tensor(name: str, value: object) -> torch.Tensor:
     return value
 
 
+def points_per_query(reference_points: torch.Tensor) -> int:
+    """P of (B, Q, P, 3) points; 1 for (B, Q, 3)."""
+    return reference_points.shape[2] if reference_points.dim() == 4 else 1
+
+
 def check_tensors(
     feats: Sequence[torch.Tensor],
     reference_points: torch.Tensor,
@@ -192,7 +197,7 @@ def check_tensors(
             f"reference_points: expected shape (B={B}, Q, 3) or (B={B}, Q, P, 3), got {tuple(points.shape)}"
         )
     same("reference_points", points)
-    Q, P = points.shape[1], points.shape[2] if points.dim() == 4 else 1
+    Q, P = points.shape[1], points_per_query(points)
     matrices = _tensor("lidar2img", lidar2img)
     if tuple(matrices.shape) != (B, N, 4, 4):
         raise ValueError(f"lidar2img: expected shape (B={B}, N={N}, 4, 4), got {tuple(matrices.shape)}")

@@ -9,7 +9,10 @@
 // A "map" is any struct with fields H, W (size) and sY, sX (element strides of its rows and pixels).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty_like.h>
+#include <ATen/ops/from_blob.h>
 
 #include <algorithm>
 #include <cmath>

@@ -2,7 +2,7 @@
 // schema, argument checks) and its CPU kernels (deformable_aggregation_kernel.cpp).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <array>
 #include <vector>

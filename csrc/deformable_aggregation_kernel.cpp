@@ -10,6 +10,7 @@
 // order. No atomics, so the results are bit-identical for any thread count.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 
 #include <algorithm>
 #include <cstdint>

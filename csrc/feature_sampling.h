@@ -2,7 +2,7 @@
 // (feature_sampling_op.cpp: schema, argument checks) and its CPU kernels (feature_sampling_kernel.cpp).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include <array>
 #include <optional>

@@ -13,6 +13,9 @@
 // is the same as the reference chain's (projection, grid_sample's tap weights) operation for operation.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/TensorOperators.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 
 #include <algorithm>
 #include <cmath>

@@ -239,9 +239,9 @@ def main(argv: list[str] | None = None) -> None:
         useful = (p.counting * len(LEVEL_SIZES) * 4 + p.locations.shape[1]) * channels * 4
         print(f"  op forward bandwidth ({bandwidth_reps} repetitions):")
         forward = cases(p)["forward"]["op"]
-        measured = forward_bandwidth(forward, useful, bandwidth_reps, warmup, bandwidth, "forward")
+        measured = forward_bandwidth(forward, useful, bandwidth_reps, warmup, "forward")
         rows.append(
-            {"case": "forward bandwidth", "threads": nthreads, "copy_gbs": bandwidth, "useful_bytes": useful}
+            {"case": "forward bandwidth", "threads": nthreads, "useful_bytes": useful}
             | {cache: m for cache, m in measured.items()}
         )
         t = interleaved(six_layers(p, layers), reps, warmup)

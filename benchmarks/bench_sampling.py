@@ -124,19 +124,14 @@ def floor(p: Problem) -> Callable[[], None]:
     return run
 
 
-def interleaved(
-    fns: dict[str, Callable[[], None]], reps: int, warmup: int, between: Callable[[], None] | None = None
-) -> dict[str, dict[str, float]]:
-    """Time several functions in alternation; milliseconds (median, min, max) per function. `between` runs
-    untimed before every timed call (e.g. `evict_caches`, for cold-cache timings)."""
+def interleaved(fns: dict[str, Callable[[], None]], reps: int, warmup: int) -> dict[str, dict[str, float]]:
+    """Time several functions in alternation; milliseconds (median, min, max) per function."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     samples: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(reps):
         for name, fn in fns.items():
-            if between is not None:
-                between()
             start = time.perf_counter()
             fn()
             samples[name].append((time.perf_counter() - start) * 1e3)
@@ -145,27 +140,26 @@ def interleaved(
     }
 
 
-_EVICTION_BUFFER: list[torch.Tensor] = []
+#: The streaming copy's buffer, in bytes: several times any last-level cache here.
+COPY_BYTES = 256 * 1024 * 1024
 
 
-def evict_caches() -> None:
-    """Overwrite 256 MB (several times any last-level cache here) on every thread, as the rest of a model
-    does between two calls of an op: the next call then starts with none of its inputs cached."""
-    if not _EVICTION_BUFFER:
-        _EVICTION_BUFFER.append(torch.empty(64 * 1024 * 1024))
-    _EVICTION_BUFFER[0].fill_(1.0)
+def streaming_copy() -> Callable[[], None]:
+    """A copy of COPY_BYTES (read + write): the bandwidth reference, and what the rest of a model does to the
+    caches between two calls of an op (the next call then starts with none of its inputs cached)."""
+    src = torch.randn(COPY_BYTES // 4)
+    dst = torch.empty_like(src)
+    return lambda: dst.copy_(src)
+
+
+def copy_gbs(copy_ms: float) -> float:
+    """GB/s (bytes read + written) of a streaming copy that took `copy_ms`."""
+    return 2 * COPY_BYTES / (copy_ms / 1e3) / 1e9
 
 
 def copy_bandwidth(reps: int) -> float:
-    """Streaming-copy bandwidth in GB/s (bytes read + written) of a 256 MB buffer."""
-    src = torch.randn(64 * 1024 * 1024)
-    dst = torch.empty_like(src)
-    times = []
-    for _ in range(reps + 1):
-        start = time.perf_counter()
-        dst.copy_(src)
-        times.append(time.perf_counter() - start)
-    return 2 * src.numel() * src.element_size() / statistics.median(times[1:]) / 1e9
+    """Streaming-copy bandwidth in GB/s (bytes read + written), the median of `reps` copies."""
+    return copy_gbs(interleaved({"copy": streaming_copy()}, reps, 1)["copy"]["median"])
 
 
 #: Repetitions of the warm / cold bandwidth timings (full runs): a cold call's time varies more than a warm
@@ -174,19 +168,24 @@ BANDWIDTH_REPS = 40
 
 
 def forward_bandwidth(
-    fn: Callable[[], None], useful_bytes: int, reps: int, warmup: int, copy_gbs: float, label: str
+    fn: Callable[[], None], useful_bytes: int, reps: int, warmup: int, label: str
 ) -> dict[str, dict[str, object]]:
-    """Time a forward warm (back-to-back calls) and cold (256 MB overwritten before each call, as the rest of a
-    model does) and print each as useful bytes per second against the streaming copy of the same run."""
+    """Time a forward warm (back-to-back calls) and cold (a timed streaming copy before each call, as the rest
+    of a model runs between two calls) and print each as useful bytes per second against the bandwidth of
+    those copies: the reference is measured in alternation with the cold calls, so that the machine's
+    bandwidth drifting between measurements (on a shared machine, by 10-25% in minutes) does not enter the
+    ratio."""
+    warm = interleaved({"op": fn}, reps, warmup)["op"]
+    cold = interleaved({"copy": streaming_copy(), "op": fn}, reps, warmup)
+    reference_gbs = copy_gbs(cold["copy"]["median"])
     out: dict[str, dict[str, object]] = {}
-    for cache, between in (("warm", None), ("cold", evict_caches)):
-        t = interleaved({"op": fn}, reps, warmup, between)["op"]
+    for cache, t in (("warm", warm), ("cold", cold["op"])):
         achieved = useful_bytes / (t["median"] / 1e3) / 1e9
         print(
             f"  {label:14s} {cache} {useful_bytes / 1e6:6.1f} MB in {t['median']:6.2f} ms = {achieved:5.1f} GB/s"
-            f" ({100 * achieved / copy_gbs:.0f}% of copy bandwidth {copy_gbs:.1f} GB/s)"
+            f" ({100 * achieved / reference_gbs:.0f}% of copy bandwidth {reference_gbs:.1f} GB/s)"
         )
-        out[cache] = {"timings_ms": t, "achieved_gbs": achieved}
+        out[cache] = {"timings_ms": t, "achieved_gbs": achieved, "copy_gbs": reference_gbs}
     return out
 
 
@@ -342,17 +341,16 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(nthreads)
     print(
         f"== bandwidth ({nthreads} threads): forward's useful bytes vs streaming copy; warm = back-to-back"
-        " calls, cold = 256 MB overwritten before each call (as in a model)"
+        " calls, cold = a 256 MB copy before each call (as in a model), that copy the reference"
     )
     bandwidth_reps = reps if args.quick else BANDWIDTH_REPS
-    bandwidth = copy_bandwidth(bandwidth_reps)
     for layout in layouts:
         cfg = Config(layout=layout)
         p = make_problem(cfg)
         # Feature values read (4 taps per valid projection and level, C each) plus the output written.
         useful = (p.valid_taps * 4 * cfg.channels + cfg.queries * cfg.channels) * 4
         fn = forward(detr3d_ops.feature_sampling, p)
-        for cache, m in forward_bandwidth(fn, useful, bandwidth_reps, warmup, bandwidth, layout).items():
+        for cache, m in forward_bandwidth(fn, useful, bandwidth_reps, warmup, layout).items():
             record(
                 "bandwidth",
                 cfg,
@@ -362,7 +360,7 @@ def main(argv: list[str] | None = None) -> None:
                 cache=cache,
                 useful_bytes=useful,
                 achieved_gbs=m["achieved_gbs"],
-                copy_gbs=bandwidth,
+                copy_gbs=m["copy_gbs"],
             )
     print()
 

@@ -2,13 +2,11 @@
 //
 // The op takes the public forms of the points and weights; its checks are the tensor checks of a plain CPU call
 // (the Python wrapper checks only the scalars there) and keep any direct torch.ops call in bounds.
-#include <Python.h>
 #include <ATen/MemoryOverlap.h>
 #include <torch/library.h>
 
 #include <cmath>
 
-#include "cpu_isa.h"
 #include "feature_sampling.h"
 
 namespace detr3d_ops {
@@ -225,56 +223,3 @@ TORCH_LIBRARY_IMPL(detr3d_ops, CPU, m) {
 }
 
 }  // namespace detr3d_ops
-
-// The module `import detr3d_ops._C` loads (which registers the ops), with functions reporting the ISA variants of
-// the vectorised loops (cpu_isa.h).
-namespace {
-
-PyObject* cpu_isa(PyObject*, PyObject*) {
-  try {
-    return PyUnicode_FromString(detr3d_ops::isa_name(detr3d_ops::active_isa()));
-  } catch (const c10::Error& e) {  // an invalid DETR3D_ISA
-    PyErr_SetString(PyExc_ValueError, e.what_without_backtrace());
-    return nullptr;
-  }
-}
-
-PyObject* resolve_isa(PyObject*, PyObject* name) {
-  const char* text = PyUnicode_AsUTF8(name);
-  if (text == nullptr) return nullptr;
-  try {
-    return PyUnicode_FromString(detr3d_ops::isa_name(detr3d_ops::isa_from_name(text)));
-  } catch (const c10::Error& e) {
-    PyErr_SetString(PyExc_ValueError, e.what_without_backtrace());
-    return nullptr;
-  }
-}
-
-PyObject* supported_isas(PyObject*, PyObject*) {
-  PyObject* names = PyList_New(0);
-  if (names == nullptr) return nullptr;
-  for (const detr3d_ops::Isa isa : detr3d_ops::supported_isas()) {
-    PyObject* name = PyUnicode_FromString(detr3d_ops::isa_name(isa));
-    const bool ok = name != nullptr && PyList_Append(names, name) == 0;
-    Py_XDECREF(name);
-    if (!ok) {
-      Py_DECREF(names);
-      return nullptr;
-    }
-  }
-  return names;
-}
-
-PyMethodDef module_methods[] = {
-    {"cpu_isa", cpu_isa, METH_NOARGS,
-     "The ISA variant the kernels run: DETR3D_ISA when set, else the widest this CPU supports."},
-    {"resolve_isa", resolve_isa, METH_O, "The variant DETR3D_ISA=name selects (ValueError if invalid here)."},
-    {"supported_isas", supported_isas, METH_NOARGS, "The ISA variants this CPU can run, narrowest first."},
-    {nullptr, nullptr, 0, nullptr}};
-
-}  // namespace
-
-extern "C" PyMODINIT_FUNC PyInit__C(void) {
-  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", nullptr, -1, module_methods};
-  return PyModule_Create(&module_def);
-}

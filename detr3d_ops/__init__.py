@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 import torch
 
 from detr3d_ops import (
+    _C,
     _registration,  # noqa: F401  (registers fake kernels and autograd)
     reference,
 )
@@ -65,6 +66,10 @@ def feature_sampling(
     Computes in float32 or float64 (all tensors of one dtype). Under autocast (mixed precision), bfloat16
     and float16 inputs are computed in float32 and the outputs are float32 (autocast's float32 policy).
     """
+    if _has_fused_kernels(_CPU) and not torch.compiler.is_compiling():
+        result = _C.sample_plain(feats, reference_points, lidar2img, image_size, pc_range, weights, eps)
+        if result is not None:  # a plain call with nothing to differentiate: done in C++ (python_module.cpp)
+            return result
     if _plain_cpu_call(feats, reference_points, lidar2img, weights):
         height, width, pc_range, eps = check_scalars(image_size, pc_range, eps)
         return _fused(feats, reference_points, lidar2img, height, width, pc_range, weights, eps)
@@ -79,8 +84,10 @@ def feature_sampling(
 
 def _plain_cpu_call(feats: object, reference_points: object, lidar2img: object, weights: object) -> bool:
     """A list of CPU tensors and CPU tensors, outside CPU autocast, where the op has kernels: the call the op
-    takes as it is, its own checks then covering the tensors. Everything else (SharedFeatures, autocast,
-    other devices, arguments of the wrong type) goes through `normalize`'s checks first."""
+    takes as it is, its own checks then covering the tensors. (`_C.sample_plain` has taken such calls already
+    unless autograd must record them, a mode or tracer is active or a scalar is not a plain number.)
+    Everything else (SharedFeatures, autocast, other devices, arguments of the wrong type) goes through
+    `normalize`'s checks first."""
     return (
         isinstance(feats, list | tuple)
         and len(feats) > 0

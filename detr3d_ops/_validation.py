@@ -94,10 +94,18 @@ def _is_sequence(value: object) -> bool:
     )
 
 
+def _float(value: object) -> float:
+    """float(value), with ints too large for a float as infinities (which the checks then refuse by name)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
 def _positive_finite(name: str, value: object) -> float:
     if not _is_real(value):
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
-    value = float(value)
+    value = _float(value)
     if not (_finite(value) and value > 0):
         raise ValueError(f"{name}: expected a positive finite number, got {value}")
     return value
@@ -124,7 +132,7 @@ def _pc_range(pc_range: object) -> tuple[float, ...] | None:
         )
     values = []
     for i, v in enumerate(pc_range):
-        if not _is_real(v) or not _finite(float(v)):
+        if not _is_real(v) or not _finite(_float(v)):
             raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
         values.append(float(v))
     for axis, name in enumerate("xyz"):

@@ -3,7 +3,7 @@
 //
 // A plain call (a list of CPU tensors, CPU tensors, plain numbers; nothing to differentiate, no autocast, no
 // mode, transform or tracer active) goes from Python straight to the op below autograd here, in one C call. In a
-// model the caches are cold at every call, and this path's cold cost is about a third of that of the same call
+// model the caches are cold at every call, and cold this path costs ~0.16 ms against ~0.4 ms for the same call
 // through Python and torch.ops (docs/experiments.md, "fourth pass"). Anything else returns None: the Python
 // wrapper then takes its general path, whose checks give the error messages. Tensor errors of a plain call come
 // from the op's own checks, which are the same on every path.
@@ -163,11 +163,15 @@ PyObject* sample_plain(PyObject*, PyObject* const* args, Py_ssize_t nargs) {
     if (!plain_cpu_tensor(args[5], t)) Py_RETURN_NONE;
     weights = *t;
   }
-  if (at::GradMode::is_enabled()) {  // a call autograd must record goes through torch.library's autograd kernel
-    bool differentiable = points->requires_grad() || lidar2img->requires_grad() || (weights && weights->requires_grad());
-    for (const at::Tensor& f : levels) differentiable = differentiable || f.requires_grad();
-    if (differentiable) Py_RETURN_NONE;
-  }
+  // A call autograd must record goes through torch.library's autograd kernel: one with an input that requires
+  // grad (in grad mode), or with a dual tensor of forward-mode AD (in any mode), which that kernel refuses.
+  const bool grad_mode = at::GradMode::is_enabled();
+  const auto differentiable = [grad_mode](const at::Tensor& x) {
+    return (grad_mode && x.requires_grad()) || x._fw_grad(/*level=*/0).defined();
+  };
+  bool any_differentiable = differentiable(*points) || differentiable(*lidar2img) || (weights && differentiable(*weights));
+  for (const at::Tensor& f : levels) any_differentiable = any_differentiable || differentiable(f);
+  if (any_differentiable) Py_RETURN_NONE;
   static const auto op =
       c10::Dispatcher::singleton().findSchemaOrThrow("detr3d_ops::feature_sampling", "").typed<FeatureSampling>();
   std::tuple<at::Tensor, at::Tensor> result;

@@ -12,6 +12,7 @@ import numpy as np
 import op_problems as op  # this folder is on sys.path (pytest's default "prepend" import mode)
 import pytest
 import torch
+import torch.autograd.forward_ad as fwad
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -226,3 +227,20 @@ def test_plain_scalars_are_a_subset_of_check_scalars_with_the_same_values(number
     if not finite:
         # nothing but exact, finite ints and floats: bools, numpy and torch scalars are Python's to check
         assert all(_C.plain_scalars(*c) is None for c in cases[:18])  # the cases holding `number`
+
+
+def test_forward_mode_ad_is_refused_rather_than_its_tangents_dropped():
+    # The op has no forward-mode derivative: a dual input must raise, never give an output without a tangent.
+    p = _problem()
+    with fwad.dual_level():
+        dual = fwad.make_dual(p.weights, torch.ones_like(p.weights))
+        assert not dual.requires_grad
+        args = (p.feats, p.reference_points, p.lidar2img, p.image_size, p.pc_range, dual, p.eps)
+        for grad_mode in (True, False):
+            with torch.set_grad_enabled(grad_mode):
+                assert _C.sample_plain(*args) is None
+                with pytest.raises(NotImplementedError, match="forward-mode AD is not supported"):
+                    detr3d_ops.feature_sampling(*args)
+        plain = (p.feats, p.reference_points, p.lidar2img, p.image_size, p.pc_range, p.weights, p.eps)
+        assert _C.sample_plain(*plain) is not None  # no dual input: plain, inside a dual level too
+        detr3d_ops.feature_sampling(*plain)

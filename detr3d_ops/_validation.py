@@ -132,9 +132,10 @@ def _pc_range(pc_range: object) -> tuple[float, ...] | None:
         )
     values = []
     for i, v in enumerate(pc_range):
-        if not _is_real(v) or not _finite(_float(v)):
+        value = _float(v) if _is_real(v) else math.nan
+        if not _finite(value):
             raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
-        values.append(float(v))
+        values.append(value)
     for axis, name in enumerate("xyz"):
         if not values[axis] < values[axis + 3]:
             raise ValueError(

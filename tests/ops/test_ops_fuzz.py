@@ -66,20 +66,20 @@ SPECIAL_POINTS = {
 
 @st.composite
 def problems(draw, *, dtypes=(F32, F64), allow_empty=True):
-    dtype = draw(st.sampled_from(dtypes), label="dtype")
-    B = draw(st.integers(0 if allow_empty else 1, 2), label="B")
-    Q = draw(st.integers(0 if allow_empty else 1, 6), label="Q")
-    P = draw(st.sampled_from([None, 1, 2, 3]), label="P")
-    N = draw(st.integers(1, 3), label="N")
-    C = draw(st.sampled_from([1, 2, 3, 4, 8, 17, 20]), label="C")
-    L = draw(st.integers(1, 3), label="L")
+    dtype = draw(st.sampled_from(dtypes))
+    B = draw(st.integers(0 if allow_empty else 1, 2))
+    Q = draw(st.integers(0 if allow_empty else 1, 6))
+    P = draw(st.sampled_from([None, 1, 2, 3]))
+    N = draw(st.integers(1, 3))
+    C = draw(st.sampled_from([1, 2, 3, 4, 8, 17, 20]))
+    L = draw(st.integers(1, 3))
     side = st.one_of(st.just(1), st.integers(1, 9))
     shapes = [(draw(side), draw(side)) for _ in range(L)]
-    weights = draw(st.sampled_from(["none", "5d", "6d"]), label="weights")
-    G = draw(st.sampled_from([g for g in range(1, C + 1) if C % g == 0]), label="G")
-    rig = draw(st.sampled_from(["random", "exact"]), label="rig")
-    normalised = rig == "random" and draw(st.booleans(), label="normalised")
-    seed = draw(st.integers(0, 2**16), label="seed")
+    weights = draw(st.sampled_from(["none", "5d", "6d"]))
+    G = draw(st.sampled_from([g for g in range(1, C + 1) if C % g == 0]))
+    rig = draw(st.sampled_from(["random", "exact"]))
+    normalised = rig == "random" and draw(st.booleans())
+    seed = draw(st.integers(0, 2**16))
     problem = op.random_rig_problem(
         seed=seed,
         n_cams=N,
@@ -98,7 +98,7 @@ def problems(draw, *, dtypes=(F32, F64), allow_empty=True):
     mats = problem.lidar2img.clone()
     eps = 1e-5
     if rig == "exact":
-        eps = draw(st.sampled_from(DYADIC_EPS), label="eps")
+        eps = draw(st.sampled_from(DYADIC_EPS))
         mats = _exact_rig(draw, N).expand(mats.shape[0], N, 4, 4).clone()
         flat = points.view(points.shape[0], -1, 3)
         for b in range(flat.shape[0]):
@@ -106,17 +106,17 @@ def problems(draw, *, dtypes=(F32, F64), allow_empty=True):
                 flat[b, k] = torch.tensor(_exact_point(draw, mats[b], eps), dtype=F64)
     # Degenerate points: NaN / inf / huge components at random (b, q, p).
     flat = points.view(points.shape[0], -1, 3)
-    for kind in draw(st.lists(st.sampled_from(sorted(SPECIAL_POINTS)), max_size=4), label="special points"):
+    for kind in draw(st.lists(st.sampled_from(sorted(SPECIAL_POINTS)), max_size=4)):
         b = draw(st.integers(0, flat.shape[0] - 1))
         k = draw(st.integers(0, flat.shape[1] - 1))
         flat[b, k] = torch.tensor(SPECIAL_POINTS[kind](draw), dtype=F64)
-    if rig == "random" and draw(st.booleans(), label="point along an optical axis"):
+    if rig == "random" and draw(st.booleans()):
         b, k = draw(st.integers(0, flat.shape[0] - 1)), draw(st.integers(0, flat.shape[1] - 1))
         axis = mats[b, 0, 2, :3] / mats[b, 0, 2, :3].norm()
         flat[b, k] = draw(st.sampled_from([1e30, -1e30, 1e6])) * axis
     # Non-finite matrix entries (rows 0-2 invalidate the camera, row 3 is unused).
     bad = st.tuples(st.integers(0, 3), st.integers(0, 3), st.sampled_from([NAN, INF, -INF]))
-    for r, c, value in draw(st.lists(bad, max_size=2), label="bad matrix entries"):
+    for r, c, value in draw(st.lists(bad, max_size=2)):
         b, n = draw(st.integers(0, mats.shape[0] - 1)), draw(st.integers(0, N - 1))
         mats[b, n, r, c] = value
     pc_range = None

@@ -131,8 +131,7 @@ def _no_tables_message(root: str | os.PathLike, path: Path, version: str) -> str
         reason = f"{str(tables)!r} has no sample.json"
     return (
         f"root {str(root)!r}: no nuScenes tables at {str(tables)!r} ({reason}); expected the folder "
-        f"holding {version}/ (sample.json, scene.json, ...), samples/ and maps/ (see the nuScenes section "
-        "of README.md)"
+        f"holding {version}/ (sample.json, scene.json, ...), samples/ and maps/ (see docs/nuscenes.md)"
     )
 
 

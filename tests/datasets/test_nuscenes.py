@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +20,7 @@ import torch
 
 from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.export import DETECTION_CATEGORY, EXPORT_INFO_FILE, export_nuscenes
-from detr3d.datasets.nuscenes import NuScenesDataset
+from detr3d.datasets.nuscenes import NuScenesDataset, open_nuscenes
 from detr3d.datasets.rig import CAM_NAMES
 from detr3d.datasets.sample import collate, normalize_images
 from detr3d.datasets.synthetic import SyntheticNuScenes
@@ -258,6 +260,21 @@ def test_filters_resize_normalisation_and_splits(root, nusc):
         NuScenesDataset(root, "v1.0-mini", ["scene-9999"], nusc=nusc)
     with pytest.raises(FileNotFoundError, match="no nuScenes tables"):
         NuScenesDataset(root, "v1.0-trainval", "val")
+
+
+def test_missing_tables_message_names_an_existing_page(tmp_path):
+    """A root without tables: the error names the docs page showing the expected folder, and that page shows it."""
+    _needs_devkit()
+    with pytest.raises(FileNotFoundError, match="no nuScenes tables") as info:
+        open_nuscenes(tmp_path / "nowhere", "v1.0-mini")
+    pages = re.findall(r"see (\S+\.md)\b", str(info.value))
+    assert pages, f"the message names no page: {info.value}"
+    for page in pages:
+        path = Path(__file__).resolve().parents[2] / page
+        assert path.is_file(), f"the message names {page}, which does not exist"
+        assert "data/nuscenes/\n  maps/" in path.read_text(encoding="utf-8"), (
+            f"{page} does not show the folder"
+        )
 
 
 # ----------------------------------------------------------------------------------- official evaluation

@@ -188,7 +188,8 @@ def test_github_slug(heading, slug):
 
 def test_the_link_check_finds_broken_links(tmp_path):
     """Every kind of broken link is reported and nothing else: a missing file, a missing image, an anchor without
-    its heading (also within the page), a link out of the tree; links in code, URLs and good anchors are not."""
+    its heading (also within the page), a link out of the tree, a link whose text is code; links inside code,
+    URLs and good anchors are not."""
     (tmp_path / "docs").mkdir()
     (tmp_path / "docs" / "other.md").write_text("# Other page\n\n## Setup\n\n## Setup\n", encoding="utf-8")
     (tmp_path / "picture.png").write_bytes(b"")
@@ -201,13 +202,14 @@ def test_the_link_check_finds_broken_links(tmp_path):
         "[bad anchor](docs/other.md#setup-2)\n"
         "[bad local anchor](#nothing)\n"
         "[outside](../elsewhere.md)\n"
+        "[`code as text`](docs/gone.md#x)\n"
         "`[in code](nowhere.md)`\n"
         "```\n[in a block](nowhere.md)\n```\n",
         encoding="utf-8",
     )
     problems = broken_links(page, tmp_path)
-    assert [p.split(": ")[0] for p in problems] == [f"README.md:{n}" for n in (4, 5, 6, 7, 8)], problems
-    assert "no such file" in problems[0] and "no such file" in problems[1]
+    assert [p.split(": ")[0] for p in problems] == [f"README.md:{n}" for n in (4, 5, 6, 7, 8, 9)], problems
+    assert "no such file" in problems[0] and "no such file" in problems[1] and "no such file" in problems[5]
     assert "no heading" in problems[2] and "no heading" in problems[3]
     assert "outside the repository" in problems[4]
 

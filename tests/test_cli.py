@@ -41,6 +41,7 @@ def trained(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_predict_writes_a_submission_file(trained, capsys):
     output = trained / "results.json"
     ckpt = str(trained / "last.pth")
@@ -75,6 +76,7 @@ def test_predict_writes_a_submission_file(trained, capsys):
     assert "written to" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_evaluate_prints_the_table_and_writes_json(trained, capsys):
     output = trained / "metrics.json"
     ckpt = str(trained / "last.pth")
@@ -89,6 +91,7 @@ def test_evaluate_prints_the_table_and_writes_json(trained, capsys):
     assert metrics["checkpoint"]["step"] == 2 and metrics["num_samples"] == 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["evaluate", "predict"])
 def test_missing_and_corrupt_checkpoints_fail_clearly(tmp_path, capsys, command, trained):
     missing = tmp_path / "nothing.pth"
@@ -101,6 +104,7 @@ def test_missing_and_corrupt_checkpoints_fail_clearly(tmp_path, capsys, command,
     assert str(corrupt) in err and "cannot be read" in err
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_model_flags_and_missing_runs(trained, tmp_path, capsys):
     assert main(["train", "--out", str(trained), "--resume", "--queries", "30", "--quiet", *COMMON]) == 2
     assert "--resume" in capsys.readouterr().err
@@ -114,6 +118,7 @@ def test_help_exits_cleanly():
     assert exc.value.code == 0
 
 
+@pytest.mark.slow
 def test_nuscenes_flow_through_the_cli(tmp_path, capsys):
     """prepare-synthetic-nuscenes -> train --data nuscenes -> predict -> official nuscenes-eval -> evaluate."""
     pytest.importorskip("nuscenes")
@@ -198,6 +203,7 @@ def test_nuscenes_flow_through_the_cli(tmp_path, capsys):
     assert "NDS" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_the_normalisation_travels_with_the_checkpoint(trained, capsys):
     import detr3d
     from detr3d.datasets.sample import NORMALIZATIONS
@@ -211,6 +217,7 @@ def test_the_normalisation_travels_with_the_checkpoint(trained, capsys):
     assert main(["evaluate", *args, "--normalization", "pytorch", "--output", str(trained / "m.json")]) == 0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error without a GPU")
 def test_cuda_without_a_gpu_is_a_clear_error(trained, capsys):
     ckpt = str(trained / "last.pth")
@@ -223,6 +230,7 @@ def test_cuda_without_a_gpu_is_a_clear_error(trained, capsys):
     assert "no CUDA GPU" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 def test_evaluate_on_cuda_matches_the_cpu(trained):
     import detr3d

@@ -301,6 +301,7 @@ def test_a_bad_file_is_one_line_naming_it_and_what_was_expected(case, files, cap
     assert re.search(case.expected, lines[0]), lines[0]
 
 
+@pytest.mark.slow
 def test_the_installed_command_exits_2_without_a_traceback(files):
     """As a user runs it: ``python -m detr3d`` (the ``detr3d`` entry point's ``main``) on a submission
     that is not JSON (the issue's case), in a fresh process."""

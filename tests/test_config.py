@@ -209,6 +209,7 @@ def test_demo_and_plain_train_run_the_demo_config(monkeypatch):
     assert fixed.train.total_steps == 7 and not fixed.run.fit_schedule_to_budget and fixed.run.epochs is None
 
 
+@pytest.mark.slow
 def test_train_with_config_writes_the_resolved_config(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "demo", *TINY_SET, "--set", "model.depth=34", "--set", "run.epochs=1"]
@@ -234,6 +235,7 @@ def test_train_with_config_writes_the_resolved_config(tmp_path, capsys):
     assert conf2.model == conf.model and conf2.data == conf.data and conf2.train.total_steps == 1
 
 
+@pytest.mark.slow
 def test_flag_only_train_writes_config_json_and_errors(tmp_path, capsys):
     out = tmp_path / "run"
     tiny = ["--image-scale", "0.04", "--layers", "2", "--queries", "20", "--embed-dims", "32"]

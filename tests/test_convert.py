@@ -299,6 +299,7 @@ def test_dcn_in_basic_blocks_and_unknown_keys_refused():
         convert_checkpoint(wrong)
 
 
+@pytest.mark.slow
 def test_convert_checkpoint_command(tmp_path, capsys):
     src, out = tmp_path / "detr3d_orig.pth", tmp_path / "converted" / "model.pth"
     torch.save({"meta": {"CLASSES": list(ORIGINAL_CLASSES)}, "state_dict": original_state_dict()}, src)

@@ -46,7 +46,7 @@ RANGES["AAE"] = (0, 1)
 NUMBER = r"(\d+\.\d+|nan)"
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.slow]  # tests/conftest.py
 
 
 def _console_script() -> Path:

@@ -207,6 +207,7 @@ def _random_state(name: str) -> dict[str, torch.Tensor]:
     return random_original_state_dict(CASES[name], seed=11)
 
 
+@pytest.mark.slow
 def test_vovnet99_keys_strides_and_channels():
     """The V-99-eSE state dict (626 tensors, 69,523,520 parameters, as the original module has) and its stage
     outputs' shapes (strides 4, 8, 16, 32; channels 256, 512, 768, 1024; the ceil-mode pooling's sizes)."""
@@ -288,6 +289,7 @@ def test_decode_matches_a_brute_force_sort():
         torch.testing.assert_close(d.bboxes, expected, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 def test_random_dcn_offsets_are_realistic():
     """The random R101-DCN weights move the taps by about a pixel and masks away from 1/2 (else the DCN
     equivalence below could not tell DCNv2 from a plain or half-weighted convolution)."""
@@ -468,6 +470,7 @@ def both(request, tmp_path_factory):
     return name, original, ours, predictions, trace
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("both", ["vovnet99"], indirect=True)
 def test_random_vovnet_weights_exercise_the_ese(both):
     """On the equivalence inputs the random V-99 is a working network: stage outputs of order 1 at strides
@@ -483,6 +486,7 @@ def test_random_vovnet_weights_exercise_the_ese(both):
     assert min(trace["ese_gate_std"]) > 0.1
 
 
+@pytest.mark.slow
 def test_every_decoder_layer_matches_the_original(both):
     name, original, ours, *_ = both
     assert len(ours) == len(original) == CASES[name].num_layers
@@ -500,6 +504,7 @@ def test_every_decoder_layer_matches_the_original(both):
         assert max(rel_cls, rel_box) < TOLERANCE[name], f"layer {layer}: cls {rel_cls:.2e}, box {rel_box:.2e}"
 
 
+@pytest.mark.slow
 def test_decoded_detections_match_the_original(both):
     name, original, ours, predictions, _ = both
     cls, box = original[-1]

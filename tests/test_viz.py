@@ -138,6 +138,7 @@ def test_run_sample_gives_every_layer_and_the_priors(tiny):
     assert model.training is False
 
 
+@pytest.mark.slow
 def test_visualize_writes_both_pngs(tiny, tmp_path):
     model, ds = tiny
     torch.set_num_threads(1)
@@ -160,6 +161,7 @@ def test_missing_matplotlib_is_a_clear_error(tiny, tmp_path, monkeypatch):
         visualize(model, ds, 0, tmp_path)
 
 
+@pytest.mark.slow
 def test_cli_visualize(tmp_path, capsys):
     run = tmp_path / "run"
     args = ["--num-samples", "1", "--steps", "1", "--quiet", "--threads", "1", *TINY]

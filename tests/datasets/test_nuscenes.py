@@ -171,6 +171,7 @@ def test_sample_contract(root, nusc, synthetic):
     assert set(syn) == set(s) and syn["meta"]["sample_token"] == meta["sample_token"]
 
 
+@pytest.mark.slow
 def test_round_trip_against_the_synthetic_dataset(root, nusc, synthetic):
     """export -> load: the same boxes, velocities, lidar2img and (up to JPEG loss) images."""
     worst = {"centre": 0.0, "size": 0.0, "yaw": 0.0, "velocity": 0.0, "lidar2img": 0.0}
@@ -431,6 +432,7 @@ def test_cli_prepare_and_official_eval(root, nusc, tmp_path, capsys):
     assert "NDS" in text and (tmp_path / "ev" / "metrics_summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_model_predictions_make_a_valid_submission(root, nusc, tmp_path):
     """predict(frame="global") on the nuScenes loader -> write_submission -> the devkit's loader."""
     from nuscenes.eval.common.loaders import load_prediction

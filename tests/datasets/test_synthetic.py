@@ -238,6 +238,7 @@ def test_validation_names_the_argument() -> None:
     assert len(list(SyntheticNuScenes(num_samples=2, image_scale=0.05))) == 2
 
 
+@pytest.mark.slow
 def test_the_dataset_does_not_import_the_export() -> None:
     """No import cycle: export builds on the dataset, never the reverse (each imports cleanly first)."""
     code = (
@@ -264,6 +265,7 @@ def test_same_index_is_bit_identical() -> None:
         np.testing.assert_array_equal(a["meta"]["num_pts"], other["meta"]["num_pts"])
 
 
+@pytest.mark.slow
 def test_splits_and_seeds_differ() -> None:
     train, val = dataset("train")[0], dataset("val")[0]
     other_seed = SyntheticNuScenes("train", num_samples=2, seed=1)[0]
@@ -478,6 +480,7 @@ def test_attributes_follow_class_and_speed() -> None:
                 assert ATTRIBUTES[attr].startswith(family + ".")
 
 
+@pytest.mark.slow
 def test_class_frequencies_are_nuscenes_like() -> None:
     ds = SyntheticNuScenes("train", num_samples=300)
     counts = np.zeros(len(CLASSES), dtype=int)

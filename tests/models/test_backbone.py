@@ -340,6 +340,7 @@ def test_dcn_init_kaiming_weight_and_zero_offsets():
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_dcn_resnet_with_zero_offsets_is_plain_resnet_with_half_conv2():
     """Zero conv_offset: offsets 0 and mask sigmoid(0) = 0.5, so each DCN conv2 is 0.5 x the plain conv2;
     with large mask logits (mask 1) it is the plain conv2."""

@@ -269,6 +269,7 @@ def test_state_dict_names_and_shapes():
     assert m.weight.abs().max() <= bound and m.weight.abs().max() > 0.9 * bound
 
 
+@pytest.mark.slow
 def test_gradcheck_functional():
     torch.manual_seed(3)
     B, C, H, W, Cout, G = 1, 4, 5, 6, 2, 2
@@ -283,6 +284,7 @@ def test_gradcheck_functional():
     assert torch.autograd.gradcheck(fn, (x, offset, mask, weight, bias))
 
 
+@pytest.mark.slow
 def test_gradcheck_module_parameters():
     torch.manual_seed(4)
     m = ModulatedDeformConv2dPack(3, 2, 3, stride=1, padding=1, deform_groups=1).double()

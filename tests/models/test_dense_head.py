@@ -128,6 +128,7 @@ def test_head_starts_at_the_focal_prior_and_20_m():
     torch.testing.assert_close(out[:, :, 10], torch.full_like(out[:, :, 10], 3.0))
 
 
+@pytest.mark.slow
 def test_model_runs_the_dense_head_only_in_training_and_logs_its_loss(tmp_path, monkeypatch):
     from detr3d.datasets.sample import collate
     from detr3d.datasets.synthetic import SyntheticNuScenes

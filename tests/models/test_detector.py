@@ -60,6 +60,7 @@ def test_extract_features_shapes_and_layouts_agree():
         assert torch.allclose(a["box_code"], b["box_code"], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_one_target():
     images, lidar2img = _inputs()
     model = _tiny().train()

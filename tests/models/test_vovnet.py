@@ -184,6 +184,7 @@ def test_v99_parameter_count_and_channels(v99):
     assert model.out_strides == [4, 8, 16, 32]
 
 
+@pytest.mark.slow
 def test_prefixed_checkpoint_loads_strictly():
     """An ``img_backbone.*`` checkpoint built from the expected keys loads after stripping the prefix."""
     g = torch.Generator().manual_seed(1)

@@ -85,6 +85,7 @@ def test_this_process_runs_the_requested_variant():
     assert _C.cpu_isa() == requested
 
 
+@pytest.mark.slow
 def test_every_variant_gives_the_same_bits(tmp_path):
     """This process's variant against every other supported one, each in a child started with DETR3D_ISA."""
     others = [isa for isa in SUPPORTED if isa != _C.cpu_isa()]
@@ -147,6 +148,7 @@ for call in (_C.cpu_isa, lambda: detr3d_ops.feature_sampling(**problem.kwargs())
 """
 
 
+@pytest.mark.slow
 def test_an_invalid_override_fails_every_call():
     """DETR3D_ISA=sse9 in the environment: the op and cpu_isa() raise ValueError naming it, every time."""
     result = subprocess.run(

@@ -295,6 +295,7 @@ def test_opcheck(case):
     torch.library.opcheck(RAW.default, args)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dynamic", [False, True])
 def test_torch_compile(dynamic):
     def fn(feat, shapes, starts, loc, w):

@@ -799,6 +799,7 @@ def test_torch_compile_automatic_dynamic_shapes():
     _check_compiled_across_query_counts(compiled, fn)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["default_eps", "pc_range_argument"])
 def test_torch_compile_dynamic_true(how):
     """dynamic=True (fullgraph): Python floats reaching the validation are traced as SymFloats.
@@ -827,6 +828,7 @@ def test_torch_compile_dynamic_true(how):
     _check_compiled_across_query_counts(compiled, fn, extra)
 
 
+@pytest.mark.slow
 def test_torch_compile_inductor():
     """The default backend. Cold compilation takes ~35 s on 2 cores (~4 s with a warm inductor cache)."""
     problem = op.random_rig_problem(

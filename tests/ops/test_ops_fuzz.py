@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 import op_problems as op  # this folder is on sys.path (pytest's default "prepend" import mode)
+import pytest
 import torch
 from hypothesis import given, note
 from hypothesis import strategies as st
@@ -27,6 +28,9 @@ F32, F64 = torch.float32, torch.float64
 NAN, INF = math.nan, math.inf
 IMAGE_HW = (20, 36)
 DYADIC_EPS = (0.25, 2.0**-10)
+pytestmark = (
+    pytest.mark.slow
+)  # hundreds of examples per property: .ci/run runs them after the README's command
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -137,6 +137,7 @@ def runs(tmp_path_factory):
     return root, stdout
 
 
+@pytest.mark.slow
 def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
     # Adam's moments after one step are 0.1 x the gradient and 0.001 x its square: a normaliser not reduced
     # over ranks (here a 2.5% error) or samples split wrongly between ranks show here, while Adam's updates
@@ -151,6 +152,7 @@ def test_first_step_gradients_equal_those_of_the_combined_batch(runs):
     assert_same_moments(ddp["optimizer"]["state"], single["optimizer"]["state"], MOMENTS_RTOL)
 
 
+@pytest.mark.slow
 def test_two_ranks_match_one_process_with_the_combined_batch(runs):
     root, _ = runs
     ddp, single = (torch.load(root / n / "last.pth", weights_only=True) for n in ("ddp", "single"))
@@ -163,6 +165,7 @@ def test_two_ranks_match_one_process_with_the_combined_batch(runs):
     torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=LOSS_RTOL, atol=0)
 
 
+@pytest.mark.slow
 def test_only_rank_zero_writes_and_prints(runs):
     root, stdout = runs
     assert sorted(p.name for p in (root / "ddp").iterdir()) == ["config.json", "last.pth", "log.jsonl"]

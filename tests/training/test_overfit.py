@@ -34,7 +34,7 @@ MIN_CAR_AP_2M = 0.80
 SCALE = 0.035
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.slow]  # tests/conftest.py
 
 
 def test_overfitting_one_sample_reaches_the_stated_map(tmp_path):

@@ -79,6 +79,7 @@ def test_op_refuses_bfloat16_outside_autocast():
         )
 
 
+@pytest.mark.slow
 def test_bfloat16_training_keeps_float32_state_and_is_close_to_float32(tmp_path, data):
     results = {}
     for precision in ("float32", "bfloat16"):
@@ -119,6 +120,7 @@ class _FakeWriter:
         self.closed = True
 
 
+@pytest.mark.slow
 def test_tensorboard_gets_the_logged_scalars(tmp_path, data, monkeypatch):
     fake = types.ModuleType("torch.utils.tensorboard")
     fake.SummaryWriter = _FakeWriter
@@ -143,6 +145,7 @@ def test_tensorboard_missing_is_a_clear_error(tmp_path, data, monkeypatch):
 # ---------------------------------------------------------------------------------- killed, resumed
 
 
+@pytest.mark.slow
 def test_resume_after_the_process_is_killed(tmp_path):
     out = tmp_path / "run"
     steps, every = 14, 3

@@ -129,6 +129,7 @@ def test_load_checkpoint_errors_name_the_file(tmp_path):
         load_checkpoint(other)
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path, tiny_data):
     cfg = _cfg()
     straight = _tiny_model()
@@ -167,6 +168,7 @@ def test_resume_continues_exactly(tmp_path, tiny_data):
     assert '"event": "resume"' in log[-4] or any('"event": "resume"' in line for line in log)
 
 
+@pytest.mark.slow
 def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, tiny_data):
     model = _tiny_model()
 
@@ -182,6 +184,7 @@ def test_nan_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, tiny_da
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
 
 
+@pytest.mark.slow
 def test_time_budget_stops_cleanly(tmp_path, tiny_data):
     summary = train(_tiny_model(), tiny_data, _cfg(total_steps=1000), tmp_path, time_budget_s=0.0)
     assert summary["reason"] == "time_budget" and summary["step"] <= 1

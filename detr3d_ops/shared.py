@@ -15,6 +15,11 @@ every pass fills and hands over a buffer of its own.
     for layer in layers:
         out, mask = feature_sampling(shared, points, lidar2img, image_size, weights=w)
 
+In-place changes of the levels behave as with plain calls: a call reads the levels as they are when it is
+made (the wrapper keeps aliases, not copies), and a backward through a call made before an in-place change of a
+level raises autograd's "modified by an inplace operation" error, word for word the plain call's (every call
+saves the levels as autograd saved tensors, which check their version counters).
+
 Eager, first-order autograd only (the buffer lives outside the graph): under torch.compile, or for a double
 backward, pass the tensors themselves.
 """
@@ -39,8 +44,9 @@ class SharedFeatures:
         self.inputs = tuple(autocast_to_float32(feats))
         if not self.inputs:
             raise ValueError("feats: expected at least one feature level, got an empty sequence")
-        # The op reads dense levels; the shared gradient buffers take exactly their strides.
-        self.feats = tuple(f.detach() if _is_dense(f) else f.detach().contiguous() for f in self.inputs)
+        # Aliases, not copies: every call reads the levels as they are then, as a plain call does (the op
+        # copies a level that is not dense, call by call, exactly as in a plain call).
+        self.feats = tuple(f.detach() for f in self.inputs)
         # Per backward pass (graph task) while it scatters: its buffer, one per level. None between passes.
         self._grads: dict[int, list[torch.Tensor]] | None = None
         self._token: torch.Tensor | None = None
@@ -66,8 +72,8 @@ class SharedFeatures:
         if self._grads is None:
             self._grads = {}
         task = _graph_task()
-        if task not in self._grads:  # the first call of this pass: its buffers
-            self._grads[task] = [torch.zeros_like(f) for f in self.feats]
+        if task not in self._grads:  # the first call of this pass: its buffers, laid out as the levels
+            self._grads[task] = [torch.zeros_like(f) for f in args.feats]
         grads = self._grads[task]
         torch.ops.detr3d_ops.feature_sampling_accumulate_grad(grads, grad_out, *args)
 
@@ -97,6 +103,21 @@ def _is_dense(t: torch.Tensor) -> bool:
     return True
 
 
+def _save_call(ctx, shared: SharedFeatures, scalars: OpArgs, points, lidar2img, weights) -> None:
+    """Saves a call's tensors for its backward, the levels too, in the plain op's order (points, matrices,
+    weights, levels): autograd's saved tensors then refuse a backward after an in-place change of any of them
+    with its own error, word for word the plain call's."""
+    ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
+    ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()), *shared.inputs)
+
+
+def _saved_call(ctx) -> OpArgs:
+    """The op arguments `_save_call` saved (checked against in-place changes as they are unpacked)."""
+    points, lidar2img, *rest = ctx.saved_tensors
+    weights = rest.pop(0) if ctx.has_weights else None
+    return ctx.scalars.with_tensors([f.detach() for f in rest], points, lidar2img, weights)
+
+
 class _Gather(torch.autograd.Function):
     """Ties the levels to a scalar token every call's `_Scatter` consumes; its backward runs after all of
     theirs in a pass and hands that pass's buffers to the levels."""
@@ -119,8 +140,7 @@ class _Scatter(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, shared, token, scalars: OpArgs, points, lidar2img, weights):
-        ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
-        ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()))
+        _save_call(ctx, shared, scalars, points, lidar2img, weights)
         B, Q, _, _ = points.shape
         return token.new_zeros(()).expand(B, Q, shared.feats[0].shape[2])
 
@@ -132,10 +152,11 @@ class _Scatter(torch.autograd.Function):
                 "SharedFeatures: feature gradients with create_graph=True (for a double backward) are not "
                 "supported; pass the feature tensors themselves"
             )
-        points, lidar2img, *rest = ctx.saved_tensors
-        weights = rest[0] if ctx.has_weights else None
-        args = ctx.scalars.with_tensors(ctx.shared.feats, points, lidar2img, weights)
-        ctx.shared._accumulate(grad_out.contiguous(), args)
+        args = _saved_call(ctx)
+        # The accumulation takes dense levels only (it must see that the buffers share no memory with them):
+        # a level that is not dense is copied, as the plain op's backward copies it.
+        dense = [f if _is_dense(f) else f.contiguous() for f in args.feats]
+        ctx.shared._accumulate(grad_out.contiguous(), args._replace(feats=dense))
         return None, grad_out.new_zeros(()), None, None, None, None
 
 
@@ -147,16 +168,14 @@ class _SharedSample(torch.autograd.Function):
     def forward(ctx, shared, link, points, lidar2img, weights, scalars: OpArgs):
         args = scalars.with_tensors(shared.feats, points, lidar2img, weights)
         out, mask = torch.ops.detr3d_ops.feature_sampling(*args)
-        ctx.shared, ctx.scalars, ctx.has_weights = shared, scalars, weights is not None
-        ctx.save_for_backward(points, lidar2img, *((weights,) if weights is not None else ()))
+        _save_call(ctx, shared, scalars, points, lidar2img, weights)
         ctx.mark_non_differentiable(mask)
         return out, mask
 
     @staticmethod
     def backward(ctx, grad_out, _grad_mask):
-        points, lidar2img, *rest = ctx.saved_tensors
-        weights = rest[0] if ctx.has_weights else None
-        args = ctx.scalars.with_tensors(ctx.shared.feats, points, lidar2img, weights)
+        args = _saved_call(ctx)
+        weights = args.weights
         grad_out = grad_out.contiguous()
         needs = ctx.needs_input_grad
         want = [False, needs[2], needs[3], needs[4] and weights is not None]

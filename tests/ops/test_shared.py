@@ -282,3 +282,83 @@ def test_a_pass_stopped_half_way_leaves_nothing_for_the_next():
         return [f.grad for f in feats]
 
     _assert_same(run("shared"), run("plain"), rtol=1e-12, atol=1e-12)
+
+
+# --- In-place changes of the levels: what a plain call does ----------------------------------------------------
+# A call reads the levels as they are when it is made (an in-place change before it is seen, by dense and
+# non-dense levels alike); an in-place change after it makes its backward raise autograd's error, word for word
+# the plain call's.
+
+
+def _levels_with_a_non_dense_one():
+    """Leaves, and levels computed from them (non-leaves, as an FPN's outputs): level 1 not dense (every other
+    element of a wider tensor), the others dense."""
+    feats, points, lidar2img, weights = _problem(channels_last=False)
+    leaves = [f.clone().requires_grad_() for f in feats]
+    levels = [f * 1 for f in leaves]
+    levels[1] = (torch.stack([leaves[1], leaves[1]], dim=-1) * 1)[..., 0]
+    assert not levels[1].is_contiguous() and levels[0].is_contiguous()
+    points.requires_grad_()
+    return leaves, levels, points, lidar2img, weights
+
+
+def _sample(levels, points, lidar2img, weights, scale: float = 1.0):
+    return detr3d_ops.feature_sampling(levels, points * scale, lidar2img, IMAGE, PC_RANGE, weights)[0]
+
+
+def _error_of(fn) -> str:
+    with pytest.raises(RuntimeError, match="modified by an inplace operation") as info:
+        fn()
+    return str(info.value)
+
+
+@pytest.mark.parametrize("changed", [0, 1], ids=["dense-level", "non-dense-level"])
+@pytest.mark.parametrize("wanted", ["all", "feats", "points"])
+def test_backward_after_an_in_place_change_raises_the_plain_calls_error(changed, wanted):
+    leaves, levels, points, lidar2img, weights = _levels_with_a_non_dense_one()
+    inputs = {"all": [*leaves, points], "feats": leaves, "points": [points]}[wanted]
+    shared = SharedFeatures(levels)
+    plain_out = _sample(levels, points, lidar2img, weights)
+    shared_out = _sample(shared, points, lidar2img, weights)
+    with torch.no_grad():
+        levels[changed].mul_(3)
+    later = _sample(shared, points, lidar2img, weights, scale=0.9)
+    plain = _error_of(lambda: torch.autograd.grad(_loss([plain_out]), inputs, retain_graph=True))
+    assert f"[torch.DoubleTensor {list(levels[changed].shape)}]" in plain
+    assert _error_of(lambda: torch.autograd.grad(_loss([shared_out]), inputs, retain_graph=True)) == plain
+    # A call made after the change reads the changed levels, and its backward is the plain call's.
+    got = torch.autograd.grad(_loss([later]), [*leaves, points], retain_graph=True)
+    expected = torch.autograd.grad(
+        _loss([_sample(levels, points, lidar2img, weights, scale=0.9)]), [*leaves, points]
+    )
+    _assert_same(list(got), list(expected), rtol=1e-12, atol=1e-12)
+
+
+def test_a_call_after_an_in_place_change_reads_the_changed_levels_dense_or_not():
+    leaves, levels, points, lidar2img, weights = _levels_with_a_non_dense_one()
+    shared = SharedFeatures(levels)
+    with torch.no_grad():
+        for level in levels:
+            level.mul_(3)
+    out = _sample(shared, points, lidar2img, weights)
+    expected = _sample(levels, points, lidar2img, weights)
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+    with torch.no_grad():
+        unchanged = _sample([level / 3 for level in levels], points, lidar2img, weights)
+    assert (out - unchanged).abs().max() > 0.1  # the change is large enough to be seen
+    got = torch.autograd.grad(_loss([out]), [*leaves, points], retain_graph=True)
+    expected_grads = torch.autograd.grad(_loss([expected]), [*leaves, points])
+    _assert_same(list(got), list(expected_grads), rtol=1e-12, atol=1e-12)
+    assert all(g.abs().sum() > 0 for g in got)
+
+
+def test_non_dense_levels_get_plain_gradients_across_calls():
+    leaves, levels, points, lidar2img, weights = _levels_with_a_non_dense_one()
+    inputs = [*leaves, points]
+    shared = _loss(
+        _layer_outputs(detr3d_ops.feature_sampling, SharedFeatures(levels), points, lidar2img, weights, 3)
+    )
+    plain = _loss(_layer_outputs(detr3d_ops.feature_sampling, levels, points, lidar2img, weights, 3))
+    got = torch.autograd.grad(shared, inputs, retain_graph=True)
+    expected = torch.autograd.grad(plain, inputs)
+    _assert_same(list(got), list(expected), rtol=1e-12, atol=1e-12)

@@ -60,14 +60,13 @@ import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any
 
 import torch
 
 from detr3d.classes import CLASSES
 from detr3d.config import ModelConfig
-from detr3d.models.detector import build_model
+from detr3d.models.state import head_sizes, model_shapes, non_finite_problem, shape_problems
 from detr3d.training.checkpoint import CHECKPOINT_FORMAT, RefusedCheckpointError, read_torch_file
 
 __all__ = [
@@ -287,26 +286,19 @@ def _infer_backbone(state: Mapping[str, Any], style: str | None) -> dict[str, An
 
 def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[str, Any]:
     try:
-        query = state["head.query_embedding.weight"]
+        sizes = head_sizes(state)
         attn_w = state["head.layers.0.cross_attn.attention_weights.weight"]
         ffn = state["head.layers.0.ffn.0.weight"]
     except KeyError as err:
         raise ConversionError(
             f"head: missing {err.args[0]!r} after renaming; not a DETR3D checkpoint?"
         ) from err
-    embed = int(query.shape[1]) // 2
-    layers = len({int(m.group(1)) for k in state if (m := re.match(r"^head\.layers\.(\d+)\.", k))})
     num_cams, num_levels = 6, 4
     if attn_w.shape[0] % (num_cams * num_levels):
         raise ConversionError(
             f"attention_weights: {attn_w.shape[0]} rows are not 6 cameras x 4 levels x points"
         )
-    config = {
-        **_infer_backbone(state, style),
-        "num_queries": int(query.shape[0]),
-        "num_layers": layers,
-        "embed_dims": embed,
-    }
+    config = {**_infer_backbone(state, style), **sizes}
     num_points = int(attn_w.shape[0]) // (num_cams * num_levels)
     if num_points != 1:
         raise ConversionError(f"cross-attention: {num_points} points per query; the original uses 1")
@@ -315,35 +307,13 @@ def _infer_config(state: Mapping[str, torch.Tensor], style: str | None) -> dict[
     return config
 
 
-@lru_cache(maxsize=8)
-def _reference_shapes(config_items: tuple[tuple[str, Any], ...]) -> dict[str, tuple[int, ...]]:
-    """Key -> shape of ``build_model(config)``'s state dict, built on the meta device (no memory)."""
-    with torch.device("meta"):
-        model = build_model(ModelConfig(**dict(config_items)))
-        return {k: tuple(v.shape) for k, v in model.state_dict().items()}
-
-
 def _check_against_model(state: dict[str, torch.Tensor], config: dict[str, Any]) -> None:
-    """Every key and shape of ``build_model(config)`` present, nothing else (a meta-device model: no memory).
-
-    ``num_batches_tracked`` counters are dropped when the model (FrozenBatchNorm2d) has none.
-    """
-    reference = _reference_shapes(tuple(sorted(config.items())))
+    """Every key and shape of ``build_model(config)`` present, nothing else (`detr3d.models.state`: no model
+    is built). ``num_batches_tracked`` counters are dropped when the model (FrozenBatchNorm2d) has none."""
+    reference = model_shapes(ModelConfig(**config))
     for key in [k for k in state if k.endswith("num_batches_tracked") and k not in reference]:
         del state[key]
-    unexpected = sorted(set(state) - set(reference))
-    missing = sorted(set(reference) - set(state))
-    wrong = sorted(k for k in set(state) & set(reference) if tuple(state[k].shape) != reference[k])
-    problems = []
-    if unexpected:
-        problems.append(f"{len(unexpected)} keys the model does not have, e.g. {unexpected[:5]}")
-    if missing:
-        problems.append(f"{len(missing)} model keys missing from the checkpoint, e.g. {missing[:5]}")
-    if wrong:
-        problems.append(
-            f"{len(wrong)} shape mismatches, e.g. {wrong[0]}: {tuple(state[wrong[0]].shape)} vs "
-            f"{reference[wrong[0]]}"
-        )
+    problems = shape_problems(state, ModelConfig(**config))
     if problems:
         raise ConversionError(
             f"the converted weights do not fit build_model({config}): " + "; ".join(problems)
@@ -401,6 +371,9 @@ def convert_checkpoint(
             f"{len(unknown)} keys have no mapping (refusing to drop them silently): {sorted(unknown)[:20]}"
             + (" ..." if len(unknown) > 20 else "")
         )
+    non_finite = non_finite_problem({key: state[key] for key in report.mapped})
+    if non_finite:
+        raise ConversionError(f"refusing to convert: {non_finite}")
     permutation = [source_classes.index(name) for name in CLASSES]
     for key in list(out):
         if _CLS_LAST.match(key):

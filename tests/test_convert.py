@@ -312,3 +312,26 @@ def test_convert_checkpoint_command(tmp_path, capsys):
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     assert main(["convert-checkpoint", str(tmp_path / "junk.pth"), str(tmp_path / "x.pth")]) == 2
     assert "cannot be loaded" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("pts_bbox_head.cls_branches.1.6.weight", math.nan),
+        ("img_backbone.layer2.0.bn1.running_var", math.inf),
+        ("img_neck.fpn_convs.3.conv.bias", -math.inf),
+    ],
+)
+def test_non_finite_source_weights_are_refused_naming_them(key, value, tmp_path, capsys):
+    """A published checkpoint of a diverged run is refused by name, by the library and by the command (which
+    then writes nothing), instead of converting into a model that predicts nothing (issue #27, item 10)."""
+    state = original_state_dict()
+    state[key].view(-1)[1] = value
+    with pytest.raises(ConversionError, match=rf"non-finite values \(NaN/inf\) in {key} \(1 of "):
+        convert_checkpoint(state)
+    src, out = tmp_path / "diverged.pth", tmp_path / "converted.pth"
+    torch.save({"state_dict": state}, src)
+    assert main(["convert-checkpoint", str(src), str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(src) in err and f"non-finite values (NaN/inf) in {key} (1 of " in err
+    assert not out.exists()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import pickle
+from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -17,6 +18,7 @@ import torch
 from detr3d.config import ModelConfig, section_from_dict
 from detr3d.io import atomic_write, describe_content
 from detr3d.models.detector import Detr3D, build_model
+from detr3d.models.state import non_finite_problem, size_problems
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -121,30 +123,50 @@ def read_torch_file(path: str | os.PathLike, *, weights_only: bool = True) -> An
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """A detr3d checkpoint (written by `detr3d.training.train` or ``detr3d convert-checkpoint``), read with
     ``weights_only=True`` (`read_torch_file`); `CheckpointError` naming the file when it is missing,
-    unreadable, refused, or not such a checkpoint."""
+    unreadable, refused, not such a checkpoint, holds a non-finite weight or optimiser state, or its model
+    config declares sizes its weights contradict (`detr3d.models.state.size_problems`: from the shapes
+    alone, so that a small file declaring a huge model is refused before that model is built)."""
     ckpt = read_torch_file(path)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "model" not in ckpt:
+    label = f"checkpoint {str(path)!r}"
+    if (
+        not isinstance(ckpt, dict)
+        or ckpt.get("format") != CHECKPOINT_FORMAT
+        or not isinstance(ckpt.get("model"), Mapping)
+    ):
         raise CheckpointError(
-            f"checkpoint {str(path)!r}: not a detr3d checkpoint (expected a dict with format "
-            f"{CHECKPOINT_FORMAT!r} and model); a published DETR3D checkpoint must first be converted with "
-            "detr3d convert-checkpoint"
+            f"{label}: not a detr3d checkpoint (expected a dict with format {CHECKPOINT_FORMAT!r} and model); "
+            "a published DETR3D checkpoint must first be converted with detr3d convert-checkpoint"
         )
+    non_finite = non_finite_problem({"model": ckpt["model"], "optimizer": ckpt.get("optimizer")})
+    if non_finite:
+        raise CheckpointError(f"{label}: refused, {non_finite}")
+    if ckpt.get("model_config"):  # before anyone builds the model it declares
+        problems = size_problems(ckpt["model"], _model_config(ckpt, label))
+        if problems:
+            raise CheckpointError(f"{label}: {'; '.join(problems)}")
     return ckpt
+
+
+def _model_config(ckpt: dict[str, Any], label: str) -> ModelConfig:
+    """The checkpoint's validated model config; `CheckpointError` naming the file and the bad key."""
+    try:
+        return section_from_dict(ModelConfig, ckpt["model_config"], "model_config")
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{label}: {err}") from err
 
 
 def model_from_checkpoint(path: str | os.PathLike) -> tuple[Detr3D, dict[str, Any]]:
     """(the model of a checkpoint in eval mode, the checkpoint dict); `CheckpointError` naming the file
-    when it has no model config or its weights do not fit it."""
+    when it has no model config or its weights do not fit it (`load_checkpoint`)."""
     ckpt = load_checkpoint(path)
+    label = f"checkpoint {str(path)!r}"
     if not ckpt.get("model_config"):
-        raise CheckpointError(f"checkpoint {str(path)!r}: has no model_config; cannot rebuild the model")
+        raise CheckpointError(f"{label}: has no model_config; cannot rebuild the model")
     try:
-        model = build_model(section_from_dict(ModelConfig, ckpt["model_config"], "model_config"))
+        model = build_model(_model_config(ckpt, label))
         model.load_state_dict(ckpt["model"])
     except (RuntimeError, ValueError, TypeError) as err:
-        raise CheckpointError(
-            f"checkpoint {str(path)!r}: the weights do not fit its model_config ({err})"
-        ) from err
+        raise CheckpointError(f"{label}: the weights do not fit its model_config ({err})") from err
     return model.eval(), ckpt
 
 

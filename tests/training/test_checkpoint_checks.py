@@ -2,8 +2,8 @@
 
 4. A small file whose model config declares a huge model is refused before that model is built: the config's
    sizes against the head's tensor shapes (a ~1 KB file with ``embed_dims = 2**20`` took 13.6 s and 4.1 GB
-   before failing). Run in a subprocess under an address-space limit, so that a regression fails instead of
-   taking the machine's memory.
+   before failing). Run under an address-space limit, so that a regression fails instead of taking the
+   machine's memory.
 10. A checkpoint holding a non-finite weight (or optimiser state) is refused, naming the tensor, by every
    loader: `load_checkpoint`, `model_from_checkpoint`, `detr3d.load_model`, ``train(resume=True)`` and the
    commands evaluate / predict / visualize ``--checkpoint`` and ``train --resume``. (``convert-checkpoint``:
@@ -12,13 +12,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import json
 import math
-import subprocess
-import sys
-import textwrap
-from collections.abc import Callable
+import resource
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -184,41 +183,26 @@ def test_non_finite_values_are_refused_naming_the_tensor(poisoned, loader, poiso
 
 # ------------------------------------------------------------------ a small file declaring a huge model
 
-_CHILD = textwrap.dedent(
-    """
-    import contextlib, io, json, resource, sys, time
-    from pathlib import Path
 
-    import detr3d
-    from detr3d.cli import main
+@contextlib.contextmanager
+def _address_space_limit(extra_mib: int) -> Iterator[None]:
+    """This process may map at most ``extra_mib`` MiB more than now (RLIMIT_AS, soft; restored after): a
+    regression fails its allocation instead of taking gigabytes of the machine's memory."""
+    vm_kib = next(
+        int(line.split()[1])
+        for line in Path("/proc/self/status").read_text().splitlines()
+        if line.startswith("VmSize:")
+    )
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = (vm_kib + extra_mib * 1024) * 1024
+    resource.setrlimit(
+        resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard)
+    )
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
-    def vm_kib():
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmSize:"):
-                return int(line.split()[1])
-
-    limit = (vm_kib() + 768 * 1024) * 1024  # 768 MiB of address space beyond what the imports took
-    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    results = {}
-    for name, argv in json.loads(sys.argv[1]).items():
-        start = time.perf_counter()
-        err = io.StringIO()
-        try:
-            with contextlib.redirect_stderr(err):
-                if argv[0] == "load_model":
-                    detr3d.load_model(argv[1])
-                    message = "loaded"
-                else:
-                    code = main(argv)
-                    message = f"exit {code}: " + err.getvalue().strip()
-        except BaseException as e:  # MemoryError included: reported, not fatal
-            message = f"{type(e).__name__}: {e}"
-        results[name] = {"message": message, "seconds": time.perf_counter() - start}
-    results["rss_growth_mib"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
-    print(json.dumps(results))
-    """
-)
 
 HUGE = {  # config key -> a declared value far beyond the file's tensors
     "embed_dims": 2**20,
@@ -228,7 +212,7 @@ HUGE = {  # config key -> a declared value far beyond the file's tensors
 
 
 def _declaring(path: Path, key: str, value: int) -> Path:
-    """A ~1.5 KB checkpoint of a TINY head whose model config declares ``key = value``."""
+    """A 3.5 KB checkpoint of a TINY head whose model config declares ``key = value``."""
     payload = {
         "format": checkpoint.CHECKPOINT_FORMAT,
         "model": {
@@ -241,28 +225,28 @@ def _declaring(path: Path, key: str, value: int) -> Path:
     return _run_folder(path, payload)
 
 
-def test_a_small_file_declaring_a_huge_model_is_refused_before_building_it(tmp_path):
-    cases, expected = {}, {}
-    for key, value in HUGE.items():
-        path = _declaring(tmp_path / key, key, value)
-        assert path.stat().st_size < 4096
-        cases[f"load_model {key}"] = ["load_model", str(path)]
-        expected[f"load_model {key}"] = (key, value, path)
-    path = _declaring(tmp_path / "cli", "embed_dims", 2**20)
-    for command, argv in {
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="reads VmSize from /proc")
+@pytest.mark.usefixtures("_restore_threads")
+@pytest.mark.parametrize("loader", ["detr3d.load_model", "evaluate", "train --resume"])
+@pytest.mark.parametrize(("key", "value"), list(HUGE.items()))
+def test_a_small_file_declaring_a_huge_model_is_refused_before_building_it(
+    key, value, loader, tmp_path, capsys
+):
+    path = _declaring(tmp_path / "run", key, value)
+    assert path.stat().st_size < 4096
+    argv = {
         "evaluate": ["evaluate", "--checkpoint", str(path), "--output", str(tmp_path / "m.json")],
         "train --resume": ["train", "--resume", "--out", str(path.parent), "--quiet"],
-    }.items():
-        cases[command] = [*argv, "--threads", "1"]
-        expected[command] = ("embed_dims", 2**20, path)
-    child = subprocess.run(
-        [sys.executable, "-c", _CHILD, json.dumps(cases)], capture_output=True, text=True, timeout=300
-    )
-    assert child.returncode == 0, child.stderr[-2000:]
-    results = json.loads(child.stdout.splitlines()[-1])
-    for name, (key, value, path) in expected.items():
-        message, seconds = results[name]["message"], results[name]["seconds"]
-        assert f"model_config.{key} = {value} does not fit the weights" in message, (name, message)
-        assert str(path) in message and "\n" not in message, (name, message)
-        assert seconds < 5, (name, seconds)  # main: 13.6 s for embed_dims = 2**20 (with no memory limit)
-    assert results["rss_growth_mib"] < 200  # main: 4.1 GB for embed_dims = 2**20
+    }.get(loader)
+    start = time.perf_counter()
+    with _address_space_limit(768):  # main: 4.1 GB for embed_dims = 2**20 (then a failed allocation here)
+        if argv is None:
+            with pytest.raises(CheckpointError) as info:
+                detr3d.load_model(path)
+            message = str(info.value)
+        else:
+            assert main([*argv, "--threads", "1"]) == 2
+            message = capsys.readouterr().err.strip()
+    assert time.perf_counter() - start < 2  # main: 13.6 s for embed_dims = 2**20 (without the limit)
+    assert f"model_config.{key} = {value} does not fit the weights" in message
+    assert str(path) in message and "\n" not in message

@@ -47,6 +47,7 @@ class SharedFeatures:
         # Aliases, not copies: every call reads the levels as they are then, as a plain call does (the op
         # copies a level that is not dense, call by call, exactly as in a plain call).
         self.feats = tuple(f.detach() for f in self.inputs)
+        self._dense = tuple(_is_dense(f) for f in self.inputs)  # strides: in-place changes keep them
         # Per backward pass (graph task) while it scatters: its buffer, one per level. None between passes.
         self._grads: dict[int, list[torch.Tensor]] | None = None
         self._token: torch.Tensor | None = None
@@ -155,7 +156,7 @@ class _Scatter(torch.autograd.Function):
         args = _saved_call(ctx)
         # The accumulation takes dense levels only (it must see that the buffers share no memory with them):
         # a level that is not dense is copied, as the plain op's backward copies it.
-        dense = [f if _is_dense(f) else f.contiguous() for f in args.feats]
+        dense = [f if d else f.contiguous() for f, d in zip(args.feats, ctx.shared._dense, strict=True)]
         ctx.shared._accumulate(grad_out.contiguous(), args._replace(feats=dense))
         return None, grad_out.new_zeros(()), None, None, None, None
 

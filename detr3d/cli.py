@@ -13,7 +13,6 @@ import argparse
 import contextlib
 import io
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,6 +31,7 @@ from detr3d.config import (
     load_config,
     section_from_dict,
     shipped_configs,
+    threads_to_use,
 )
 from detr3d.convert import BOX_CONVENTIONS, convert_checkpoint_file
 from detr3d.datasets.build import DEFAULT_SYNTHETIC_SCALE, build_dataset
@@ -88,19 +88,14 @@ class UsageError(ValueError):
     """A bad combination of arguments; reported as ``detr3d: error: ...``, exit code 2."""
 
 
-def _auto_threads() -> int:
-    """Intra-op threads: the cores not already busy (1-minute load average), at least 1; under torchrun the
-    cores shared by its local processes. Oversubscribing PyTorch's OpenMP kernels is very costly on a
-    shared machine."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    local_world = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1))
-    if local_world > 1:
-        return max(1, cores // local_world)
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        load = 0.0
-    return max(1, min(cores, int(cores - load + 0.5)))
+def _add_threads(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads: 0 is every core this process may use (its CPU affinity; under torchrun, "
+        "divided among the local ranks), more than that is an error (default: train/demo the config's "
+        "run.threads, the other commands 0)",
+    )
 
 
 # ------------------------------------------------------------------------------------------- train, demo
@@ -128,7 +123,7 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--tensorboard", action="store_true", help="also write TensorBoard scalars to OUT/tensorboard"
     )
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: the idle cores)")
+    _add_threads(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -152,18 +147,33 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         out.append("data.skip_bad_samples=true")
     if args.cbgs:
         out.append("data.cbgs=true")
-    if args.threads:
+    if args.threads is not None:
         out.append(f"run.threads={args.threads}")
     return out
 
 
 def _training_config(args: argparse.Namespace, config_name: str, extra: Sequence[str] = ()) -> Config:
-    if getattr(args, "resume", False):
-        if args.config:
-            raise UsageError("--config: not with --resume (a resumed run keeps its config.json)")
-        out = getattr(args, "run.out") or load_config(config_name).run.out
-        return resume_config(check_output_path(out, "--out", folder=True), [*_overrides(args), *extra])
-    return load_config(getattr(args, "config", None) or config_name, [*extra, *_overrides(args)])
+    """The config ``train`` / ``demo`` run: ``--config`` (else ``config_name``) or, with ``--resume``, the
+    run's config.json, then ``extra`` and the flags. An error about a key that a shorthand flag set names
+    the flag too, e.g. ``--image-scale (data.image_scale): expected ...``."""
+    try:
+        if getattr(args, "resume", False):
+            if args.config:
+                raise UsageError("--config: not with --resume (a resumed run keeps its config.json)")
+            out = getattr(args, "run.out")
+            out = load_config(config_name).run.out if out is None else out
+            return resume_config(check_output_path(out, "--out", folder=True), [*_overrides(args), *extra])
+        return load_config(getattr(args, "config", None) or config_name, [*extra, *_overrides(args)])
+    except ValueError as err:
+        given = {key: f"{flag} ({key})" for flag, _, key, _ in CONFIG_FLAGS if getattr(args, key) is not None}
+        raise _naming_the_flag(err, given) from err
+
+
+def _naming_the_flag(err: ValueError, names: dict[str, str]) -> ValueError:
+    """``err``, its leading ``KEY: ...`` renamed ``names[KEY]: ...`` (e.g. ``--image-scale
+    (data.image_scale)``): the user typed the flag, the config's check names the key."""
+    key = str(err).partition(":")[0]
+    return ValueError(f"{names[key]}{str(err)[len(key) :]}") if key in names else err
 
 
 def _print_summary(summary: dict[str, Any], config: Config) -> None:
@@ -186,13 +196,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     extra = [f"run.time_budget_s={args.minutes * 60.0}"] if args.minutes is not None else []
     if args.val_samples is not None:
         extra.append(f"data.val_samples={args.val_samples}")
-    config = load_config("demo", [*extra, *_overrides(args)])
+    config = _training_config(args, "demo", extra)
     check_output_path(config.run.out, "--out", folder=True)
     m, data = config.model, config.data
     print(
         f"demo (detr3d/configs/demo.json): ResNet-{m.depth}, {m.num_queries} + {m.num_proposals} proposal "
         f"queries, {m.num_layers} layers, image scale {data.image_scale}, {config.train.precision}, "
-        f"{torch.get_num_threads()} threads, budget {config.run.time_budget_s or 0:.0f} s"
+        f"{threads_to_use(config.run.threads, 'run.threads')} threads, "
+        f"budget {config.run.time_budget_s or 0:.0f} s"
     )
     model, summary, config = run_training(config, quiet=args.quiet)
     _print_summary(summary, config)
@@ -229,7 +240,7 @@ def _add_checkpoint_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="drop samples with missing images and replace undecodable ones (counted; default: an error)",
     )
-    p.add_argument("--threads", type=int, default=0, help="torch threads (default: the idle cores)")
+    _add_threads(p)
 
 
 def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
@@ -263,15 +274,19 @@ def _eval_dataset(args: argparse.Namespace, ckpt: dict[str, Any]) -> Any:
     info = ckpt.get("dataset") or {}
     nuscenes = args.data == "nuscenes"
     scale = args.image_scale or info.get("image_scale", None if nuscenes else DEFAULT_SYNTHETIC_SCALE)
-    data = DataConfig(
-        dataset=args.data,
-        root=args.root,
-        version=args.version,
-        val_split=args.split,
-        image_scale=scale,
-        val_samples=args.num_samples,
-        skip_bad_samples=args.skip_bad_samples,
-    )
+    try:
+        data = DataConfig(
+            dataset=args.data,
+            root=args.root,
+            version=args.version,
+            val_split=args.split,
+            image_scale=scale,
+            val_samples=args.num_samples,
+            skip_bad_samples=args.skip_bad_samples,
+        )
+    except ValueError as err:
+        given = {"image_scale": "--image-scale"} if args.image_scale is not None else {}
+        raise _naming_the_flag(err, given) from err
     seed = args.seed if args.seed is not None else info.get("seed", 0)
     return build_dataset(data, _recorded_normalization(ckpt), val=True, seed=seed)
 
@@ -295,8 +310,10 @@ def _print_result(result: dict[str, Any]) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     model, ckpt = _checkpoint_model(args)
-    output = Path(args.output) if args.output else Path(args.checkpoint).parent / f"metrics_{args.split}.json"
-    check_output_path(output, "--output")
+    output = (
+        Path(args.checkpoint).parent / f"metrics_{args.split}.json" if args.output is None else args.output
+    )
+    output = check_output_path(output, "--output")
     dataset = _eval_dataset(args, ckpt)
     result = evaluate_model(
         model,
@@ -375,7 +392,9 @@ def _cmd_prepare_synthetic_nuscenes(args: argparse.Namespace) -> int:
 
 
 def _cmd_nuscenes_eval(args: argparse.Namespace) -> int:
-    out_dir = args.out_dir or Path(args.results).parent / f"nuscenes_eval_{args.split}"
+    out_dir = (
+        Path(args.results).parent / f"nuscenes_eval_{args.split}" if args.out_dir is None else args.out_dir
+    )
     check_output_path(out_dir, "--out-dir", folder=True)
     try:
         summary = run_official_eval(
@@ -474,6 +493,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--image-scale", type=float, default=0.14, help="image scale of 1600x900 (default 0.14)")
     p.add_argument("--seed", type=int, default=0, help="synthetic dataset seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace the tables of an existing export")
+    _add_threads(p)
 
     p = sub.add_parser("nuscenes-eval", help="the official devkit metric of a submission file")
     p.add_argument("--root", required=True, help="nuScenes root (holds VERSION/)")
@@ -536,8 +556,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code. Under `torchrun`, ``train`` runs as one rank of a
     distributed job; the other commands refuse to run with WORLD_SIZE > 1."""
     args = _parser().parse_args(argv)
-    torch.set_num_threads(getattr(args, "threads", 0) or _auto_threads())
     try:
+        torch.set_num_threads(threads_to_use(getattr(args, "threads", None) or 0, "--threads"))
         if distributed.world_size_from_env() > 1:
             return _run_distributed(args)
         return _COMMANDS[args.command](args)

@@ -28,8 +28,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from detr3d.datasets.rig import scaled_image_size
 from detr3d.datasets.sample import NORMALIZATIONS as IMAGE_NORMALIZATIONS
 from detr3d.io import read_json, write_json
+from detr3d.messages import shown
 
 __all__ = [
     "CONFIG_NAME",
@@ -62,9 +64,13 @@ NORMS = ("frozen", "batch")
 STYLES = ("pytorch", "caffe")
 
 
+#: Seeds are 63-bit (`torch.Generator.manual_seed` and the stream's seed mixing take int64).
+MAX_SEED = 2**63 - 1
+
+
 def _check(ok: bool, name: str, expected: str, value: Any) -> None:
     if not ok:
-        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+        raise ValueError(f"{name}: expected {expected}, got {shown(value)}")
 
 
 def _is_int(value: Any) -> bool:
@@ -72,7 +78,39 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite int or float (an int too large for a float is not)."""
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond the float range
+        return False
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, the count PyTorch uses); under `torchrun`, the
+    share of one of the node's ``LOCAL_WORLD_SIZE`` processes (at least 1)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    local_world = os.environ.get("LOCAL_WORLD_SIZE", "1")
+    if not local_world.isdigit() or int(local_world) < 1:
+        raise ValueError(
+            f"environment variable LOCAL_WORLD_SIZE: expected a positive int, got {local_world!r}"
+        )
+    return max(1, cores // int(local_world))
+
+
+def threads_to_use(threads: Any, name: str) -> int:
+    """The torch threads ``threads`` asks for: 0 means every usable core (`usable_cores`), else a count up to
+    that; anything else is a ValueError naming ``name`` (``threads`` of `RunConfig`, ``--threads``).
+    Oversubscribing the cores makes PyTorch's OpenMP kernels several times slower, so it is refused."""
+    cores = usable_cores()
+    _check(
+        _is_int(threads) and 0 <= threads <= cores,
+        name,
+        f"0 (all {cores} usable cores) or a count from 1 to {cores}",
+        threads,
+    )
+    return threads or cores
 
 
 @dataclass
@@ -205,9 +243,12 @@ class TrainConfig:
         for name in ("total_steps", "batch_size", "log_every", "checkpoint_every"):
             value = getattr(self, name)
             _check(_is_int(value) and value > 0, name, "a positive int", value)
-        for name in ("warmup_steps", "num_workers", "seed"):
+        for name in ("warmup_steps", "num_workers"):
             value = getattr(self, name)
             _check(_is_int(value) and value >= 0, name, "a non-negative int", value)
+        _check(
+            _is_int(self.seed) and 0 <= self.seed <= MAX_SEED, "seed", "an int in 0 .. 2**63 - 1", self.seed
+        )
         for name in ("weight_decay", "backbone_lr_mult", "dense_weight", "dense_depth_weight"):
             value = getattr(self, name)
             _check(_is_number(value) and value >= 0, name, "a non-negative number", value)
@@ -231,8 +272,8 @@ class DataConfig:
 
     ``dataset`` "synthetic" (the embedded dataset) or "nuscenes" (``root`` / ``version`` tables);
     ``split`` the training split (None: "train" (synthetic) or "mini_train" (nuScenes)) and ``val_split``
-    the one ``detr3d demo`` evaluates on (None: "val" or "mini_val"); ``image_scale`` of 1600x900 (None:
-    the stored nuScenes size; the synthetic dataset then uses 0.14); ``num_samples`` / ``val_samples`` of
+    the one ``detr3d demo`` evaluates on (None: "val" or "mini_val"); ``image_scale`` of 1600x900, at most 1
+    (None: the stored nuScenes size; the synthetic dataset then uses 0.14); ``num_samples`` / ``val_samples`` of
     the synthetic splits (None: all); ``cbgs`` class-balanced grouping and sampling of the training
     split (mmdet3d's ``CBGSDataset``: every class as frequent as the most frequent one, by duplicating
     samples); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
@@ -252,8 +293,8 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         _check(self.dataset in DATASETS, "dataset", f"one of {DATASETS}", self.dataset)
-        if self.image_scale is not None and not (math.isfinite(self.image_scale) and self.image_scale > 0):
-            raise ValueError(f"image_scale: expected a positive number or null, got {self.image_scale!r}")
+        if self.image_scale is not None:
+            scaled_image_size(self.image_scale)  # the rig's bounds: a positive size, at most 1600x900
         for name in ("num_samples", "val_samples"):
             value = getattr(self, name)
             _check(value is None or (_is_int(value) and value >= 1), name, "a positive int or null", value)
@@ -265,8 +306,9 @@ class RunConfig:
     ``train.total_steps = ceil(epochs * len(train set) / batch_size)``; ``time_budget_s`` stops (and saves)
     when training has taken that long; ``fit_schedule_to_budget`` (with a budget) sets
     ``train.total_steps`` from the measured step time, before and while training, so that the warm-up +
-    cosine schedule ends with the budget; ``threads`` torch threads (0: the idle cores); ``device`` where
-    the model runs ("cuda": the sampling op then takes its pure-PyTorch reference path)."""
+    cosine schedule ends with the budget; ``threads`` torch threads, at most `usable_cores` (0: all of them,
+    whatever else runs: on a shared machine give a count); ``device`` where the model runs ("cuda": the
+    sampling op then takes its pure-PyTorch reference path)."""
 
     out: str = "runs/train"
     epochs: float | None = None
@@ -280,7 +322,8 @@ class RunConfig:
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number or null, got {value!r}")
-        _check(_is_int(self.threads) and self.threads >= 0, "threads", "a non-negative int", self.threads)
+        _check(self.out != "", "out", "a folder path (an empty one would be the current folder)", self.out)
+        threads_to_use(self.threads, "threads")
         _check(self.device in DEVICES, "device", f"one of {DEVICES}", self.device)
         if self.fit_schedule_to_budget and self.time_budget_s is None:
             raise ValueError("fit_schedule_to_budget: needs time_budget_s")
@@ -353,14 +396,20 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
                 _coerce(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args, strict=True))
             )
     else:
-        is_number = isinstance(value, int | float) and not isinstance(value, bool)
-        if hint is float and is_number:
-            return float(value)
+        if hint is float and isinstance(value, int | float) and not isinstance(value, bool):
+            try:
+                return float(value)
+            except OverflowError:  # an int beyond the float range
+                raise ValueError(f"{key}: expected float, got {shown(value)}, too large for one") from None
         if (hint is bool and isinstance(value, bool)) or (hint is str and isinstance(value, str)):
             return value
-        if hint is int and is_number and isinstance(value, int):
+        if hint is int and _is_int(value):
+            if value.bit_length() > 63:  # torch and numpy take int64
+                raise ValueError(
+                    f"{key}: expected an int of at most 64 bits (-2**63 .. 2**63 - 1), got {shown(value)}"
+                )
             return value
-    raise ValueError(f"{key}: expected {_type_name(hint)}, got {value!r} ({type(value).__name__})")
+    raise ValueError(f"{key}: expected {_type_name(hint)}, got {shown(value)} ({type(value).__name__})")
 
 
 def section_from_dict(cls: type, values: Any, name: str) -> Any:
@@ -405,11 +454,13 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ValueError(f"--set {text!r}: expected SECTION.KEY=VALUE, e.g. model.num_queries=300")
+        raise ValueError(f"--set {shown(text)}: expected SECTION.KEY=VALUE, e.g. model.num_queries=300")
     try:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
+    except ValueError as err:  # an integer literal beyond Python's int_max_str_digits
+        raise ValueError(f"{key}: expected a value of its type, got a {len(raw)}-character number") from err
     return key, value
 
 

@@ -41,6 +41,8 @@ def check_output_path(path: str | os.PathLike, what: str, *, folder: bool = Fals
     folder): `IsADirectoryError` / `NotADirectoryError` naming ``what`` when it is a folder (a file), or
     lies below a file. Commands call it before long work, so that hours of evaluation do not end in a
     failed write."""
+    if path == "":  # Path("") is the current folder
+        raise ValueError(f"{what}: expected a path, got an empty string")
     path = Path(path)
     if folder and path.exists() and not path.is_dir():
         raise NotADirectoryError(f"{what} {str(path)!r}: is a file; expected a folder (created if missing)")

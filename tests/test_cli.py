@@ -235,3 +235,17 @@ def test_evaluate_on_cuda_matches_the_cpu(trained):
         for a, b in zip(boxes[:20], gpu[token][:20], strict=True):
             assert a["detection_name"] == b["detection_name"]
             assert a["detection_score"] == pytest.approx(b["detection_score"], abs=1e-4)
+
+
+@pytest.mark.parametrize("steps", ["1", "2"])
+def test_resume_to_a_step_already_reached_is_refused_and_writes_nothing(trained, capsys, steps):
+    """The run in ``trained`` is at step 2: ``--steps 1`` (or 2) leaves nothing to train. Said with the step
+    numbers (no NaN loss of a step never run), and the run's files are left as they were."""
+    before = {p.name: p.read_bytes() for p in trained.iterdir() if p.is_file()}
+    assert main(["train", "--out", str(trained), "--resume", "--steps", steps, "--quiet", *COMMON]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("detr3d: error: --resume: "), captured.err
+    assert f"already at step 2, and train.total_steps is {steps}: nothing to train" in lines[0]
+    assert "--steps N with N > 2" in lines[0] and "nan" not in captured.out + captured.err
+    assert {p.name: p.read_bytes() for p in trained.iterdir() if p.is_file()} == before

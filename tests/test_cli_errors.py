@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import subprocess
 import sys
@@ -312,3 +313,152 @@ def test_the_installed_command_exits_2_without_a_traceback(files):
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"detr3d: error: results {str(files['ckpt'])!r}: ")
     assert re.search(RESULTS_CASES["ckpt"], lines[0]), lines[0]
+
+
+# ------------------------------------------------------------------------------------------- bad values
+#
+# Flag and --set values out of range, as an adversarial user gives them. Each is one line naming the flag
+# or key and what was expected, exit 2, bounded in length (a 400-digit number is not echoed in full), and
+# nothing is written: not the run folder, not config.json or log.jsonl, not the current folder.
+
+CORES = len(os.sched_getaffinity(0))
+THREADS = rf"expected 0 \(all {CORES} usable cores\) or a count from 1 to {CORES}, got"
+SCALE = r"expected a number in \(0, 1\] \(1: the cameras' 1600x900; larger only upsamples\), got"
+DIGITS_400 = "1" + "0" * 399
+VALUE_CASES: dict[str, tuple[list[str], str, str]] = {  # argv ({name}: files[name]), named, expected regex
+    "train --threads -2": (["train", "--threads", "-2"], "--threads: ", f"{THREADS} -2$"),
+    "train --threads cores+1": (
+        ["train", "--threads", str(CORES + 1)],
+        "--threads: ",
+        f"{THREADS} {CORES + 1}$",
+    ),
+    "demo --threads -2": (["demo", "--threads", "-2"], "--threads: ", f"{THREADS} -2$"),
+    "evaluate --threads -2": (
+        ["evaluate", *(CKPT % "ckpt").split(), "--threads", "-2"],
+        "--threads: ",
+        THREADS,
+    ),
+    "train --set run.threads=-1": (["train", "--set", "run.threads=-1"], "run.threads: ", f"{THREADS} -1$"),
+    "train --set run.threads=cores+1": (
+        ["train", "--set", f"run.threads={CORES + 1}"],
+        "run.threads: ",
+        f"{THREADS} {CORES + 1}$",
+    ),
+    "train --set data.image_scale=1e308": (
+        ["train", "--set", "data.image_scale=1e308"],
+        "data.image_scale: ",
+        f"{SCALE} 1e\\+308$",
+    ),
+    "train --image-scale 100": (
+        ["train", "--image-scale", "100"],
+        "--image-scale (data.image_scale): ",
+        SCALE,
+    ),
+    "demo --image-scale 100": (["demo", "--image-scale", "100"], "--image-scale (data.image_scale): ", SCALE),
+    "train --image-scale 1e-9 (an empty image)": (
+        ["train", "--image-scale", "1e-9"],
+        "--image-scale (data.image_scale): ",
+        "gives an empty image",
+    ),
+    "evaluate --image-scale 100": (
+        ["evaluate", *(CKPT % "ckpt").split(), "--image-scale", "100"],
+        "--image-scale: ",
+        SCALE,
+    ),
+    "prepare-synthetic-nuscenes --image-scale 100": (
+        ["prepare-synthetic-nuscenes", "--root", "export", "--image-scale", "100"],
+        "image_scale: ",
+        SCALE,
+    ),
+    "train --set train.seed=99999999999999999999": (
+        ["train", "--set", "train.seed=99999999999999999999"],
+        "train.seed: ",
+        r"expected an int of at most 64 bits .*, got 99999999999999999999",
+    ),
+    "train --seed 99999999999999999999": (
+        ["train", "--seed", "99999999999999999999"],
+        "--seed (train.seed): ",
+        r"expected an int of at most 64 bits",
+    ),
+    "train --seed -1": (
+        ["train", "--seed", "-1"],
+        "--seed (train.seed): ",
+        r"expected an int in 0 \.\. 2\*\*63 - 1",
+    ),
+    "train --set train.lr=(400 digits)": (
+        ["train", "--set", f"train.lr={DIGITS_400}"],
+        "train.lr: ",
+        r"expected float, got an int of magnitude ~10\*\*399, too large for one",
+    ),
+    "train --set train.log_every=(400 digits)": (
+        ["train", "--set", f"train.log_every={DIGITS_400}"],
+        "train.log_every: ",
+        r"got an int of magnitude ~10\*\*399$",
+    ),
+    "train --set train.seed=(5000 digits)": (
+        ["train", "--set", "train.seed=" + "9" * 5000],
+        "train.seed: ",
+        r"got a 5000-character number$",
+    ),
+    "train --out ''": (["train", "--out", ""], "--out (run.out): ", r"expected a folder path .*, got ''$"),
+    "train --set run.out=''": (["train", "--set", 'run.out=""'], "run.out: ", r"expected a folder path"),
+    "train --resume --out ''": (
+        ["train", "--resume", "--out", ""],
+        "--out: ",
+        "expected a path, got an empty",
+    ),
+    "demo --out ''": (["demo", "--out", ""], "--out (run.out): ", r"expected a folder path"),
+    "evaluate --output ''": (
+        ["evaluate", *(CKPT % "ckpt").split(), "--output", ""],
+        "--output: ",
+        "expected a path, got an empty string$",
+    ),
+    "predict --output ''": (
+        ["predict", *(CKPT % "ckpt").split(), "--output", ""],
+        "--output: ",
+        "expected a path, got an empty string$",
+    ),
+    "visualize --out-dir ''": (
+        ["visualize", *(CKPT % "ckpt").split(), "--out-dir", ""],
+        "--out-dir: ",
+        "expected a path, got an empty string$",
+    ),
+    "prepare-synthetic-nuscenes --root ''": (
+        ["prepare-synthetic-nuscenes", "--root", ""],
+        "--root: ",
+        "expected a path, got an empty string$",
+    ),
+    "convert-checkpoint IN ''": (
+        ["convert-checkpoint", "{foreign.pth}", ""],
+        "OUT: ",
+        "expected a path, got an empty string$",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(VALUE_CASES.values()), ids=list(VALUE_CASES))
+def test_a_bad_value_is_one_bounded_line_naming_it_and_nothing_is_written(
+    case, files, tmp_path, monkeypatch, capsys
+):
+    argv, named, expected = case
+    monkeypatch.chdir(tmp_path)  # relative and empty output paths would land here
+    argv = [re.sub(r"\{([^}]+)\}", lambda m: str(files[m.group(1)]), part) for part in argv]
+    if argv[0] in ("train", "demo") and "--resume" not in argv:
+        # tiny, were a check to regress; the case's own values come last (a --set of the image scale too)
+        tiny = TINY_RUN.replace("--image-scale 0.04", "--set data.image_scale=0.04").split()
+        argv = [argv[0], *tiny, "--set", 'run.out="run"', *argv[1:]]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"detr3d: error: {named}"), captured.err
+    assert re.search(expected, lines[0]), lines[0]
+    assert len(lines[0]) < 400, lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_missing_tensorboard_writes_no_run_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails
+    out = tmp_path / "run"
+    assert main(["train", *TINY_RUN.split(), "--tensorboard", "--out", str(out), "--threads", "1"]) == 2
+    assert "pip install tensorboard" in capsys.readouterr().err
+    assert not out.exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, fields
 
 import pytest
@@ -267,3 +268,73 @@ def test_devices_and_normalizations_are_checked_by_name():
     with pytest.raises(ValueError, match="model.normalization: expected one of"):
         load_config("demo", ["model.normalization=bgr"])
     assert load_config("demo", ["model.normalization=dd3d"]).model.normalization == "dd3d"
+
+
+# ------------------------------------------------------------------------------------- threads, bounds
+
+
+def test_threads_zero_is_every_core_the_process_may_use_whatever_the_load(monkeypatch):
+    from detr3d.config import threads_to_use
+
+    cores = len(os.sched_getaffinity(0))
+    monkeypatch.setattr(os, "getloadavg", lambda: (64.0, 64.0, 64.0), raising=False)  # a busy machine
+    assert threads_to_use(0, "run.threads") == cores
+    assert threads_to_use(cores, "run.threads") == cores and threads_to_use(1, "run.threads") == 1
+    for bad in (-1, cores + 1, 2**70, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=rf"^--threads: expected 0 \(all {cores} usable cores\)"):
+            threads_to_use(bad, "--threads")
+    assert load_config("demo", ["run.threads=0"]).run.threads == 0  # kept as asked: portable
+    with pytest.raises(ValueError, match=rf"^run\.threads: expected .* from 1 to {cores}, got {cores + 1}$"):
+        load_config("demo", [f"run.threads={cores + 1}"])
+
+
+def test_under_torchrun_the_local_ranks_share_the_cores(monkeypatch):
+    from detr3d.config import threads_to_use, usable_cores
+
+    cores = len(os.sched_getaffinity(0))
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert usable_cores() == threads_to_use(0, "--threads") == max(1, cores // 2)
+    with pytest.raises(ValueError, match="--threads: expected"):
+        threads_to_use(max(1, cores // 2) + 1, "--threads")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "two")
+    with pytest.raises(ValueError, match="environment variable LOCAL_WORLD_SIZE: expected a positive int"):
+        usable_cores()
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("data.image_scale=1e308", r"data\.image_scale: expected a number in \(0, 1\] .*, got 1e\+308$"),
+        ("data.image_scale=100", r"data\.image_scale: expected a number in \(0, 1\]"),
+        ("data.image_scale=1e-9", r"data\.image_scale: 1e-09 gives an empty image"),
+        (
+            f"data.image_scale=1{'0' * 400}",
+            r"data\.image_scale: expected float or null, got an int of magnitude",
+        ),
+        ("train.seed=99999999999999999999", r"train\.seed: expected an int of at most 64 bits"),
+        (f"train.seed={2**63}", r"train\.seed: expected an int of at most 64 bits"),
+        ("train.seed=-1", r"train\.seed: expected an int in 0 \.\. 2\*\*63 - 1, got -1$"),
+        (
+            f"train.lr=1{'0' * 400}",
+            r"^train\.lr: expected float, got an int of magnitude ~10\*\*400, too large",
+        ),
+        (
+            f"train.seed={'9' * 5000}",
+            r"^train\.seed: expected a value of its type, got a 5000-character number$",
+        ),
+        ('run.out=""', r"^run\.out: expected a folder path \(an empty one would be the current folder\)"),
+    ],
+)
+def test_out_of_range_values_name_the_key_in_one_bounded_line(override, message):
+    with pytest.raises(ValueError, match=message) as err:
+        load_config("demo", [override])
+    assert len(str(err.value)) < 300 and "\n" not in str(err.value)
+
+
+def test_the_largest_values_in_range_are_accepted():
+    conf = load_config("demo", ["data.image_scale=1", f"train.seed={2**63 - 1}"])
+    assert conf.data.image_scale == 1.0 and conf.train.seed == 2**63 - 1
+    with pytest.raises(ValueError, match=r"^seed: expected an int in 0 \.\. 2\*\*63 - 1, got an int of"):
+        TrainConfig(seed=10**400)  # built directly, not from JSON: the dataclass's own check
+    with pytest.raises(ValueError, match=r"^dropout: expected a number in \[0, 1\), got an int of magnitude"):
+        ModelConfig(dropout=10**400)

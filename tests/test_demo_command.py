@@ -7,15 +7,18 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 
 import detr3d
+import detr3d.cli
 from detr3d.config import load_config
 from detr3d.datasets.sample import collate
 from detr3d.datasets.synthetic import SyntheticNuScenes
@@ -166,3 +169,71 @@ def test_the_demo_checkpoint_loads_predicts_and_reproduces_the_metric(demo):
     again = evaluate_model(model, val)
     for key in ("mAP", "NDS", "mATE", "mASE", "mAOE"):
         assert again[key] == pytest.approx(metrics[key], abs=1e-3), key
+
+
+# ------------------------------------------------------------------------------------------------ threads
+
+CORES = len(os.sched_getaffinity(0))  # the cores this process may use: the count the demo must take
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_the_demo_trains_on_every_core_of_a_busy_machine(monkeypatch, tmp_path, capsys):
+    """Even with a 1-minute load average of 64 (another job just ended), the demo's header says, and its
+    training loop runs on, every core of the process's affinity. In-process, the loop replaced by a probe."""
+    import detr3d.training.run as run
+
+    monkeypatch.setattr(os, "getloadavg", lambda: (64.0, 64.0, 64.0), raising=False)
+    seen = []
+
+    def probe(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        raise _Stop
+
+    monkeypatch.setattr(run, "seconds_per_step", lambda *args, **kwargs: 0.1)
+    monkeypatch.setattr(run, "train", probe)
+    args = [
+        "demo",
+        "--minutes",
+        "0.05",
+        "--image-scale",
+        str(SCALE),
+        "--out",
+        str(tmp_path / "demo"),
+        "--quiet",
+    ]
+    with pytest.raises(_Stop):
+        detr3d.cli.main(args)
+    assert f", {CORES} threads, " in capsys.readouterr().out
+    assert seen == [CORES]
+
+
+def _burn(n: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+@pytest.mark.slow
+def test_the_demo_command_says_every_core_right_after_a_busy_minute(tmp_path):
+    """As the README's command runs right after its own build: 2 CPU-burning processes raise the 1-minute
+    load average (to at least 1, or for at most 90 s), end, and then ``detr3d demo`` must still say every
+    core. The rule this replaced (cores minus the load average) said 1 thread here."""
+    burners = _burn(2)
+    try:
+        deadline = time.monotonic() + 90
+        while os.getloadavg()[0] < 1.0 and time.monotonic() < deadline:
+            time.sleep(1)
+    finally:
+        for p in burners:
+            p.kill()
+            p.wait()
+    assert os.getloadavg()[0] >= 0.5, "the load average did not rise; the test shows nothing"
+    out = tmp_path / "demo"
+    args = ["demo", "--minutes", "0.02", "--val-samples", "1", "--image-scale", str(SCALE)]
+    args += ["--out", str(out), "--quiet"]
+    proc = subprocess.run(
+        [str(_console_script()), *args], capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f", {CORES} threads, " in proc.stdout, proc.stdout

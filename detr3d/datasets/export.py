@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from detr3d.classes import ATTRIBUTES, CLASSES
-from detr3d.datasets.rig import CAM_NAMES, load_rig
+from detr3d.datasets.rig import CAM_NAMES, load_rig, scaled_image_size
 from detr3d.datasets.synthetic import SyntheticNuScenes
 from detr3d.geometry import lidar_to_global, matrix_to_quaternion, upright_global_yaw, yaw_to_quaternion
 from detr3d.io import write_json
@@ -252,6 +252,7 @@ def export_nuscenes(
     samples_per_scene = _check_int("samples_per_scene", samples_per_scene, 1)
     seed = _check_int("seed", seed, 0)
     jpeg_quality = _check_int("jpeg_quality", jpeg_quality, 1)
+    scaled_image_size(image_scale)  # the rig's bounds, before any folder is made
     counts: dict[str, int] = {}
     for split, requested in (("train", train_scenes), ("val", val_scenes)):
         if split not in names:

@@ -42,7 +42,6 @@ order within a scene.
 from __future__ import annotations
 
 import json
-import math
 import os
 import warnings
 from collections.abc import Sequence
@@ -58,6 +57,7 @@ from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.rig import CAM_NAMES, scaled_image_size
 from detr3d.datasets.sample import normalize_images, resolve_normalization
 from detr3d.geometry import box_corners, quaternion_to_matrix
+from detr3d.messages import shown
 
 __all__ = [
     "INSTALL_HINT",
@@ -233,16 +233,12 @@ class NuScenesDataset(torch.utils.data.Dataset):
         skip_bad_samples: bool = False,
     ) -> None:
         require_devkit()
-        if image_scale is not None and (
-            isinstance(image_scale, bool)
-            or not isinstance(image_scale, int | float)
-            or not (math.isfinite(image_scale) and image_scale > 0)
-        ):
-            raise ValueError(f"image_scale: expected a positive finite number, got {image_scale!r}")
+        if image_scale is not None:
+            scaled_image_size(image_scale)  # the rig's bounds, checked before the tables are read
         if isinstance(pad_divisor, bool) or not isinstance(pad_divisor, int) or pad_divisor < 1:
             raise ValueError(f"pad_divisor: expected a positive int, got {pad_divisor!r}")
         if pc_range is not None and len(pc_range) != 6:
-            raise ValueError(f"pc_range: expected 6 numbers or None, got {pc_range!r}")
+            raise ValueError(f"pc_range: expected 6 numbers or None, got {shown(pc_range)}")
         self.root = Path(root)
         self.version = version
         self.nusc = open_nuscenes(root, version, verbose) if nusc is None else nusc

@@ -8,7 +8,6 @@ y forward, z up, 1.84 m above the ego origin. Every 4x4 here maps homogeneous co
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -17,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from detr3d.geometry import quaternion_to_matrix
+from detr3d.messages import shown
 
 #: The camera order of the contract (and of the mmdet3d nuScenes infos).
 CAM_NAMES: tuple[str, ...] = (
@@ -30,6 +30,9 @@ CAM_NAMES: tuple[str, ...] = (
 
 #: Size (H, W) of the full-resolution nuScenes image the JSON intrinsics belong to.
 FULL_IMAGE_SIZE: tuple[int, int] = (900, 1600)
+#: The largest image scale: 1 is the cameras' own 1600x900 and a larger scale only upsamples (at 100, one
+#: sample of six cameras would take 100 GiB).
+MAX_IMAGE_SCALE = 1.0
 
 RIG_FILE = "nuscenes_rig_n015.json"
 
@@ -64,8 +67,12 @@ def sensor_to_ego(sensor: str | dict[str, Any]) -> np.ndarray:
 
 def scaled_image_size(image_scale: float) -> tuple[int, int]:
     """(H, W) of the 1600x900 image resized by ``image_scale`` (rounded), before padding."""
-    if not (isinstance(image_scale, int | float) and math.isfinite(image_scale) and image_scale > 0):
-        raise ValueError(f"image_scale: expected a positive finite number, got {image_scale!r}")
+    number = isinstance(image_scale, int | float) and not isinstance(image_scale, bool)
+    if not (number and 0 < image_scale <= MAX_IMAGE_SCALE):  # exact for any int; NaN fails
+        raise ValueError(
+            f"image_scale: expected a number in (0, {MAX_IMAGE_SCALE:g}] (1: the cameras' 1600x900; larger "
+            f"only upsamples), got {shown(image_scale)}"
+        )
     h = int(round(FULL_IMAGE_SIZE[0] * image_scale))
     w = int(round(FULL_IMAGE_SIZE[1] * image_scale))
     if h < 1 or w < 1:

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 import detr3d_ops
 from detr3d.boxes import CODE_DIM, PC_RANGE, range_to_metres
+from detr3d.messages import shown
 
 __all__ = ["DecoderLayer", "Detr3DCrossAttention", "Detr3DHead", "Sampler", "inverse_sigmoid"]
 
@@ -35,10 +36,15 @@ def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
 
 
 def _check_pc_range(pc_range: Sequence[float]) -> tuple[float, ...]:
-    values = tuple(float(v) for v in pc_range)
-    if len(values) != 6 or not all(values[i] < values[i + 3] for i in range(3)):
+    try:
+        values = tuple(float(v) for v in pc_range)
+    except (TypeError, ValueError, OverflowError):  # not numbers, or an int beyond the float range
+        values = ()
+    finite = len(values) == 6 and all(math.isfinite(v) for v in values)
+    if not (finite and all(values[i] < values[i + 3] for i in range(3))):
         raise ValueError(
-            f"pc_range: expected (x_min, y_min, z_min, x_max, y_max, z_max), min < max, got {pc_range!r}"
+            "pc_range: expected (x_min, y_min, z_min, x_max, y_max, z_max), finite, min < max, "
+            f"got {shown(pc_range)}"
         )
     return values
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from detr3d.io import json_safe
 
-__all__ = ["LOG_NAME", "open_log"]
+__all__ = ["LOG_NAME", "open_log", "summary_writer"]
 
 LOG_NAME = "log.jsonl"
 
@@ -28,18 +28,24 @@ class _JsonLog:
         self.file.close()
 
 
+def summary_writer() -> type:
+    """TensorBoard's ``SummaryWriter`` (optional: only with train.tensorboard), else an ImportError saying
+    what to install; `run_training` asks before it writes anything."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:
+        raise ImportError(
+            "tensorboard: TrainConfig.tensorboard / --tensorboard needs the tensorboard package "
+            f"(pip install tensorboard); {err}"
+        ) from err
+    return SummaryWriter
+
+
 class _TensorBoardLog:
     """The numeric fields of the "train" records as TensorBoard scalars (``train/loss`` ...) per step."""
 
     def __init__(self, path: Path) -> None:
-        try:
-            from torch.utils.tensorboard import SummaryWriter  # optional: only with train.tensorboard
-        except ImportError as err:
-            raise ImportError(
-                "tensorboard: TrainConfig.tensorboard / --tensorboard needs the tensorboard package "
-                f"(pip install tensorboard); {err}"
-            ) from err
-        self.writer = SummaryWriter(log_dir=str(path))
+        self.writer = summary_writer()(log_dir=str(path))
 
     def write(self, record: dict[str, Any]) -> None:
         if record.get("event") != "train":

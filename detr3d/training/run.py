@@ -11,13 +11,14 @@ from typing import Any
 
 import torch
 
-from detr3d.config import CONFIG_NAME, Config, load_config, save_config
+from detr3d.config import CONFIG_NAME, Config, load_config, save_config, threads_to_use
 from detr3d.datasets.build import build_dataset
 from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.detector import Detr3D, build_model
 from detr3d.training import distributed
 from detr3d.training.budget import seconds_per_step
 from detr3d.training.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint, resolve_device
+from detr3d.training.logs import summary_writer
 from detr3d.training.loop import train
 
 __all__ = ["resume_config", "run_training"]
@@ -25,7 +26,7 @@ __all__ = ["resume_config", "run_training"]
 
 def resume_config(out: str | Path, overrides: list[str]) -> Config:
     """The config of the run in ``out`` (its ``config.json``) with ``overrides`` applied, for ``--resume``;
-    the model must stay the checkpoint's."""
+    the model must stay the checkpoint's, and a fixed schedule must end after the checkpoint's step."""
     out = Path(out)
     ckpt = load_checkpoint(out / CHECKPOINT_NAME)
     if not (out / CONFIG_NAME).is_file():
@@ -37,6 +38,12 @@ def resume_config(out: str | Path, overrides: list[str]) -> Config:
         raise ValueError(
             f"--resume: the model of {str(out / CHECKPOINT_NAME)!r} cannot change; drop the model.* overrides"
         )
+    step, total = ckpt.get("step"), config.train.total_steps
+    if config.run.epochs is None and isinstance(step, int) and step >= total:
+        raise ValueError(
+            f"--resume: the run in {str(out)!r} is already at step {step}, and train.total_steps is {total}: "
+            f"nothing to train; give --steps N with N > {step} to train further"
+        )
     return config
 
 
@@ -46,9 +53,10 @@ def run_training(
     """Train as ``config`` says, in ``config.run.out`` (resuming its last.pth when ``resume``). Returns the
     trained model, the summary of `train` and the resolved config (``train.total_steps`` as run), which is
     also written to ``OUT/config.json``."""
-    if config.run.threads:
-        torch.set_num_threads(config.run.threads)
+    torch.set_num_threads(threads_to_use(config.run.threads, "run.threads"))
     cfg = config.train
+    if cfg.tensorboard:
+        summary_writer()  # a missing package is an error before the run folder gets its files
     if quiet:
         cfg = dataclasses.replace(cfg, progress=False)
     dataset = build_dataset(config.data, config.model.normalization, seed=cfg.seed)

@@ -252,5 +252,12 @@ def test_argument_checks():
         head(feats, _rig()[0], IMAGE_SIZE)
     with pytest.raises(ValueError, match="pc_range"):
         Detr3DHead(pc_range=(0, 0, 0, 1, 1))
+    for huge in (10**400, -(10**5000)):  # no OverflowError, and not hundreds of digits in the message
+        with pytest.raises(
+            ValueError, match=r"pc_range: expected .*, got \(0, 0, 0, 1, 1, (an|a negative) int of magnitude"
+        ):
+            Detr3DHead(pc_range=(0, 0, 0, 1, 1, huge))
+    with pytest.raises(ValueError, match="finite"):
+        Detr3DHead(pc_range=(0, 0, 0, 1, 1, math.inf))
     with pytest.raises(ValueError, match="num_heads"):
         DecoderLayer(Detr3DCrossAttention(embed_dims=12), num_heads=8)

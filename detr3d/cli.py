@@ -40,6 +40,7 @@ from detr3d.evaluation.devkit import SUBMISSION_META, run_official_eval, summary
 from detr3d.evaluation.inference import evaluate_model, predict
 from detr3d.evaluation.metric import format_table
 from detr3d.io import check_output_path, write_json
+from detr3d.messages import shown
 from detr3d.training import distributed
 from detr3d.training.checkpoint import CheckpointError, model_from_checkpoint, resolve_device, save_model
 from detr3d.training.run import resume_config, run_training
@@ -244,10 +245,13 @@ def _add_checkpoint_args(p: argparse.ArgumentParser) -> None:
 
 
 def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
+    """The flags ``names`` (dests), where given, are positive and fit int64 (they become sizes, indices)."""
     for name in names:
         value = getattr(args, name, None)
-        if value is not None and not value > 0:
-            raise UsageError(f"--{name.replace('_', '-')}: expected a positive number, got {value}")
+        if value is not None and not 0 < value < 2**63:
+            raise UsageError(
+                f"--{name.replace('_', '-')}: expected a positive number below 2**63, got {shown(value)}"
+            )
 
 
 def _recorded_normalization(ckpt: dict[str, Any]) -> str:

@@ -365,6 +365,11 @@ VALUE_CASES: dict[str, tuple[list[str], str, str]] = {  # argv ({name}: files[na
         "--image-scale: ",
         SCALE,
     ),
+    "evaluate --num-samples 99999999999999999999": (
+        ["evaluate", "--checkpoint", "{ckpt}", "--num-samples", "99999999999999999999"],
+        "--num-samples: ",
+        "expected a positive number below 2\\*\\*63, got 99999999999999999999$",
+    ),
     "prepare-synthetic-nuscenes --image-scale 100": (
         ["prepare-synthetic-nuscenes", "--root", "export", "--image-scale", "100"],
         "image_scale: ",

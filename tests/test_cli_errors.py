@@ -5,6 +5,10 @@ a checkpoint, ...), a folder where a file is expected and the reverse.
 Each case runs ``main(argv)`` in-process and asserts exit status 2 and exactly one stderr line
 ``detr3d: error: ...`` naming the file and saying what was expected (so no traceback either); every case
 fails before a model runs (output paths are checked before the work that would end in writing them). `test_the_installed_command_exits_2_without_a_traceback` runs one in a subprocess.
+
+Then every flag or ``--set`` value out of range (thread counts, image scales, seeds, numbers of hundreds or
+thousands of digits, empty output paths): the same one line, naming the flag or key, bounded in length, and
+nothing written anywhere.
 """
 
 from __future__ import annotations

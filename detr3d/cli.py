@@ -40,12 +40,12 @@ from detr3d.evaluation.devkit import SUBMISSION_META, run_official_eval, summary
 from detr3d.evaluation.inference import evaluate_model, predict
 from detr3d.evaluation.metric import format_table
 from detr3d.io import check_output_path, write_json
-from detr3d.messages import shown
 from detr3d.training import distributed
 from detr3d.training.checkpoint import CheckpointError, model_from_checkpoint, resolve_device, save_model
 from detr3d.training.run import resume_config, run_training
 from detr3d.training.step import NonFiniteLossError
 from detr3d.viz import visualize
+from detr3d_ops._messages import shown
 
 __all__ = ["CONFIG_FLAGS", "main"]
 

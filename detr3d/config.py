@@ -31,7 +31,7 @@ from typing import Any
 from detr3d.datasets.rig import scaled_image_size
 from detr3d.datasets.sample import NORMALIZATIONS as IMAGE_NORMALIZATIONS
 from detr3d.io import read_json, write_json
-from detr3d.messages import shown
+from detr3d_ops._messages import shown
 
 __all__ = [
     "CONFIG_NAME",

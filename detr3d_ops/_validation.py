@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import torch
 
+from detr3d_ops._messages import shown
+
 
 class OpArgs(NamedTuple):
     """The arguments of ``torch.ops.detr3d_ops.feature_sampling`` in its schema's order; the backward and
@@ -105,17 +107,22 @@ def _float(value: object) -> float:
 def _positive_finite(name: str, value: object) -> float:
     if not _is_real(value):
         raise TypeError(f"{name}: expected a real number, got {type(value).__name__}")
-    value = _float(value)
-    if not (_finite(value) and value > 0):
-        raise ValueError(f"{name}: expected a positive finite number, got {value}")
-    return value
+    number = _float(value)
+    if not (_finite(number) and number > 0):
+        too_big_for_float = isinstance(value, numbers.Integral) and not _finite(number)
+        raise ValueError(
+            f"{name}: expected a positive finite number, got {shown(value) if too_big_for_float else number}"
+        )
+    return number
 
 
 def _image_size(image_size: object) -> tuple[float, float]:
     if isinstance(image_size, torch.Tensor):
         image_size = image_size.tolist()
     if not _is_sequence(image_size) or len(image_size) != 2:
-        raise ValueError(f"image_size: expected (H_img, W_img), two positive numbers, got {image_size!r}")
+        raise ValueError(
+            f"image_size: expected (H_img, W_img), two positive numbers, got {shown(image_size)}"
+        )
     return _positive_finite("image_size[0] (H_img)", image_size[0]), _positive_finite(
         "image_size[1] (W_img)", image_size[1]
     )
@@ -128,13 +135,13 @@ def _pc_range(pc_range: object) -> tuple[float, ...] | None:
         pc_range = pc_range.tolist()
     if not _is_sequence(pc_range) or len(pc_range) != 6:
         raise ValueError(
-            f"pc_range: expected None or 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max), got {pc_range!r}"
+            f"pc_range: expected None or 6 numbers (x_min, y_min, z_min, x_max, y_max, z_max), got {shown(pc_range)}"
         )
     values = []
     for i, v in enumerate(pc_range):
         value = _float(v) if _is_real(v) else math.nan
         if not _finite(value):
-            raise ValueError(f"pc_range[{i}]: expected a finite number, got {v!r}")
+            raise ValueError(f"pc_range[{i}]: expected a finite number, got {shown(v)}")
         values.append(value)
     for axis, name in enumerate("xyz"):
         if not values[axis] < values[axis + 3]:

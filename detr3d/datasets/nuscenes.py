@@ -57,7 +57,7 @@ from detr3d.classes import ATTRIBUTES, CLASSES
 from detr3d.datasets.rig import CAM_NAMES, scaled_image_size
 from detr3d.datasets.sample import normalize_images, resolve_normalization
 from detr3d.geometry import box_corners, quaternion_to_matrix
-from detr3d.messages import shown
+from detr3d_ops._messages import shown
 
 __all__ = [
     "INSTALL_HINT",

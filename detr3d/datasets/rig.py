@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from detr3d.geometry import quaternion_to_matrix
-from detr3d.messages import shown
+from detr3d_ops._messages import shown
 
 #: The camera order of the contract (and of the mmdet3d nuScenes infos).
 CAM_NAMES: tuple[str, ...] = (

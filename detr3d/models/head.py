@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 import detr3d_ops
 from detr3d.boxes import CODE_DIM, PC_RANGE, range_to_metres
-from detr3d.messages import shown
+from detr3d_ops._messages import shown
 
 __all__ = ["DecoderLayer", "Detr3DCrossAttention", "Detr3DHead", "Sampler", "inverse_sigmoid"]
 

@@ -980,6 +980,32 @@ def test_bad_arguments_raise(case):
         reference.feature_sampling(**kw)
 
 
+HUGE = 10**400  # too large for a float; its repr has 401 digits
+
+
+@pytest.mark.parametrize(
+    ("change", "name"),
+    [
+        (dict(pc_range=(0, 0, 0, 1, 1, HUGE)), "pc_range[5]"),
+        (dict(pc_range=tuple(range(500))), "pc_range"),
+        (dict(eps=HUGE), "eps"),
+        (dict(image_size=(HUGE, 8)), "image_size[0] (H_img)"),
+        (dict(image_size=list(range(500))), "image_size"),
+    ],
+)
+def test_huge_scalars_are_refused_in_one_short_line(change, name):
+    """A value of hundreds of digits or items is named and shown in brief (issue #27, item 9), not as ``inf``
+    or in full."""
+    kw = _valid_kwargs()
+    kw.update(change)
+    for fn in (feature_sampling, reference.feature_sampling):
+        with pytest.raises(ValueError) as error:
+            fn(**kw)
+        message = str(error.value)
+        assert message.startswith(f"{name}: expected ") and "\n" not in message
+        assert len(message) < 200 and " inf" not in message
+
+
 @pytest.mark.parametrize("case", list(BAD_ARGS))
 def test_bad_arguments_read_the_same_on_every_path(case, monkeypatch):
     """A plain CPU call leaves its tensor checks to the C++ op, the reference chain and the fake kernels make

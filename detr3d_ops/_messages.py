@@ -1,4 +1,5 @@
-"""Values as error messages show them: `shown` keeps a message one readable line whatever the value."""
+"""Values as error messages show them: `shown` keeps a message one readable line whatever the value (the ops'
+checks and detr3d's config, CLI and loaders all use it)."""
 
 from __future__ import annotations
 

@@ -410,6 +410,11 @@ VALUE_CASES: dict[str, tuple[list[str], str, str]] = {  # argv ({name}: files[na
         "train.seed: ",
         r"got a 5000-character number$",
     ),
+    "train --batch-size 2**62": (  # a batch larger than the split was collected forever
+        ["train", "--batch-size", str(2**62)],
+        "train.batch_size: ",
+        r"expected at most the \d+ samples of the training split, got 4611686018427387904$",
+    ),
     "train --out ''": (["train", "--out", ""], "--out (run.out): ", r"expected a folder path .*, got ''$"),
     "train --set run.out=''": (["train", "--set", 'run.out=""'], "run.out: ", r"expected a folder path"),
     "train --resume --out ''": (

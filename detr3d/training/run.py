@@ -60,6 +60,11 @@ def run_training(
     if quiet:
         cfg = dataclasses.replace(cfg, progress=False)
     dataset = build_dataset(config.data, config.model.normalization, seed=cfg.seed)
+    if cfg.batch_size > len(dataset):  # a batch would repeat samples (and a huge one would never be collected)
+        raise ValueError(
+            f"train.batch_size: expected at most the {len(dataset)} samples of the training split, "
+            f"got {cfg.batch_size}"
+        )
     if config.run.epochs is not None:
         cfg = dataclasses.replace(
             cfg, total_steps=max(1, math.ceil(config.run.epochs * len(dataset) / cfg.batch_size))

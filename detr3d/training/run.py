@@ -60,7 +60,8 @@ def run_training(
     if quiet:
         cfg = dataclasses.replace(cfg, progress=False)
     dataset = build_dataset(config.data, config.model.normalization, seed=cfg.seed)
-    if cfg.batch_size > len(dataset):  # a batch would repeat samples (and a huge one would never be collected)
+    # a batch larger than the split would repeat samples (and a huge one would never be collected)
+    if cfg.batch_size > len(dataset):
         raise ValueError(
             f"train.batch_size: expected at most the {len(dataset)} samples of the training split, "
             f"got {cfg.batch_size}"

@@ -214,12 +214,13 @@ inline void index_rows(const Tap<T>* taps, int64_t begin, int64_t end, int64_t H
 }
 
 // Owner-writes scatter of one gradient image row: grad_row (row y of one map, pixels at stride sX, each a
-// C-vector) receives go_rows[t.q * C + c] * weight_of(t, k, g, j) from every inside tap j of taps[k], k in
-// [first[y], first[y + 2]), in that order. The caller owns the row (and has zeroed it).
+// C-vector) receives go_rows[t.q * C + c] * weight_of(t, k, g, j) from every inside tap j on row y of taps[k],
+// k in [first, last) (taps with y0 = y - 1 or y0 = y), in that order. The caller owns the row (and has
+// zeroed it).
 template <typename T, typename WeightOf>
-inline void scatter_row_taps(T* grad_row, int64_t sX, int64_t y, const Tap<T>* taps, const std::vector<int64_t>& first,
-                             const T* go_rows, int64_t C, int64_t G, int64_t group, const WeightOf& weight_of) {
-  for (int64_t k = first[y]; k < first[y + 2]; ++k) {
+inline void scatter_taps_on_row(T* grad_row, int64_t sX, int64_t y, const Tap<T>* taps, int64_t first, int64_t last,
+                                const T* go_rows, int64_t C, int64_t G, int64_t group, const WeightOf& weight_of) {
+  for (int64_t k = first; k < last; ++k) {
     const Tap<T>& t = taps[k];
     const int top = t.y0 == y ? 0 : 2;  // taps 0, 1 lie on row y0; taps 2, 3 on row y0 + 1
     const T* go = go_rows + t.q * C;
@@ -232,6 +233,13 @@ inline void scatter_row_taps(T* grad_row, int64_t sX, int64_t y, const Tap<T>* t
       }
     }
   }
+}
+
+// scatter_taps_on_row for the taps of row y listed by index_rows: [first[y], first[y + 2]).
+template <typename T, typename WeightOf>
+inline void scatter_row_taps(T* grad_row, int64_t sX, int64_t y, const Tap<T>* taps, const std::vector<int64_t>& first,
+                             const T* go_rows, int64_t C, int64_t G, int64_t group, const WeightOf& weight_of) {
+  scatter_taps_on_row(grad_row, sX, y, taps, first[y], first[y + 2], go_rows, C, G, group, weight_of);
 }
 
 inline void zero_plane_or_map(void* base, int64_t elem, int64_t H, int64_t W, int64_t sY, int64_t sX,

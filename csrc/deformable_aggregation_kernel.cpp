@@ -7,7 +7,8 @@
 // The machinery is the feature-sampling op's (bilinear_taps.h): the forward and the backward's sums walk
 // output rows and move contiguous C-vectors with the shared channel loops; the feature gradient is written by
 // owning tasks, each zeroing one image row of one map and gathering the taps that touch it, sorted, in a fixed
-// order. No atomics, so the results are bit-identical for any thread count.
+// order. No atomics, so the results are bit-identical for any thread count. The backward's plan lists only the
+// image rows that taps touch, so its memory grows with the taps, never with the maps' declared sizes.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
@@ -18,6 +19,7 @@
 #include <vector>
 
 #include "bilinear_taps.h"
+#include "checked_arithmetic.h"
 #include "deformable_aggregation.h"
 
 namespace detr3d_ops {
@@ -47,7 +49,7 @@ inline Tap<T> location_tap(const T* loc, int64_t e, int64_t q, const Map& m) {
 }
 
 // The work of a pass over every (location, level) with C channels, for the parallel grain.
-int64_t pass_work(const AggregationProblem& pr) { return pr.B * pr.A * pr.P * pr.N * pr.L * pr.C; }
+int64_t pass_work(const AggregationProblem& pr) { return saturating_mul(pr.B, pr.A, pr.P, pr.N, pr.L, pr.C); }
 
 // ---------------------------------------------------------------------------------------------------------
 // Forward: a task owns output rows (b, a) and adds up their locations in (point, camera, level) order.
@@ -129,13 +131,20 @@ void backward_locations_weights(const AggregationProblem& pr, const std::vector<
   });
 }
 
-// Every counting location's tap on every level, in (b, n, l) buckets sorted by tap_before, and for each
-// bucket the index of the taps touching each image row (index_rows).
+// Every counting location's tap on every level, in (b, n, l) buckets sorted by tap_before.
 template <typename T>
 struct TapBuckets {
   std::vector<Tap<T>> taps;
-  std::vector<int64_t> start;               // B * N * L + 1
-  std::vector<std::vector<int64_t>> rows;   // B * N * L
+  std::vector<int64_t> start;  // B * N * L + 1
+
+  // The taps of bucket k touching image row y (those with y0 = y - 1 or y0 = y): [first, last) of `taps`.
+  std::pair<int64_t, int64_t> touching(int64_t k, int64_t y) const {
+    const auto y0_below = [](const Tap<T>& t, int64_t row) { return t.y0 < row; };
+    const auto begin = taps.begin() + start[k], end = taps.begin() + start[k + 1];
+    const auto first = std::lower_bound(begin, end, y - 1, y0_below);
+    const auto last = std::lower_bound(first, end, y + 1, y0_below);
+    return {first - taps.begin(), last - taps.begin()};
+  }
 };
 
 template <typename T>
@@ -150,9 +159,8 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
   tb.start.assign(B * N * L + 1, 0);
   for (int64_t k = 0; k < B * N * L; ++k) tb.start[k + 1] = tb.start[k] + count[k / L];
   tb.taps.resize(tb.start[B * N * L]);
-  tb.rows.resize(B * N * L);
   // A task fills and sorts the L buckets of one (b, n).
-  at::parallel_for(0, B * N, grain_for(B * N, A * P * L * 64), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, B * N, grain_for(B * N, saturating_mul(A, P, L, 64)), [&](int64_t begin, int64_t end) {
     for (int64_t bn = begin; bn < end; ++bn) {
       const int64_t b = bn / N, n = bn % N;
       std::vector<int64_t> fill(tb.start.begin() + bn * L, tb.start.begin() + (bn + 1) * L);
@@ -165,7 +173,6 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
       for (int64_t l = 0; l < L; ++l) {
         const int64_t k = bn * L + l;
         std::sort(tb.taps.begin() + tb.start[k], tb.taps.begin() + tb.start[k + 1], tap_before<T>);
-        index_rows(tb.taps.data(), tb.start[k], tb.start[k + 1], maps[n * L + l].H, tb.rows[k]);
       }
     }
   });
@@ -173,18 +180,22 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
 }
 
 // The owner-writes plan of one batch element's feature gradient (the same for every b). Each image row
-// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. Image rows sorted by that interval
-// and merged where they overlap form the tasks ("clusters"). A cluster zeroes the rows of dim 1 from the end of
-// the previous cluster (or 0) to its own end (the last one: to the end of dim 1, so rows no map covers are
-// zeroed too), then scatters its image rows in order. Without overlapping maps (feature_maps_format's layout)
-// every cluster is one image row.
+// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. The image rows some tap touches
+// (in any batch element), sorted by that interval and merged where they overlap, form the scatter tasks
+// ("clusters"): a cluster zeroes the rows of dim 1 from the end of the previous task to its own end, then
+// scatters its image rows in order. Rows no tap touches are only zeroed: a gap longer than kZeroPiece elements
+// becomes zero-only tasks of that size (its rest goes to the next task), and so do the rows after the last
+// cluster, to the end of dim 1. The plan thus holds at most two image rows per tap and one task per kZeroPiece
+// elements of the gradient: its memory grows with the taps and the tensor, never with the maps' declared
+// sizes (overlapping maps may declare dim 1 many times over). An element of dim 1 receives the taps of the
+// image rows covering it, which overlap there and so share a cluster, in (interval start, n, l, y) order.
 struct ImageRow {
   int64_t n, l, y;
 };
 
 struct Cluster {
   int64_t zero_begin, zero_end;  // rows of dim 1 this task zeroes
-  int64_t first_row, last_row;   // its image rows: plan.rows[first_row, last_row)
+  int64_t first_row, last_row;   // its image rows: plan.rows[first_row, last_row) (none for zero-only tasks)
 };
 
 struct ScatterPlan {
@@ -192,12 +203,38 @@ struct ScatterPlan {
   std::vector<Cluster> clusters;
 };
 
-ScatterPlan plan_scatter(const AggregationProblem& pr) {
+constexpr int64_t kZeroPiece = int64_t{1} << 16;  // elements a zero-only task zeroes (256 KiB of float32)
+
+// The image rows of map (n, l) that a tap of some batch element touches (its y0 and y0 + 1 inside the map):
+// ascending, each once.
+template <typename T>
+void touched_rows(const AggregationProblem& pr, const TapBuckets<T>& tb, int64_t n, int64_t l,
+                  std::vector<int64_t>& ys) {
+  const int64_t H = pr.maps[n * pr.L + l].H;
+  ys.clear();
+  for (int64_t b = 0; b < pr.B; ++b) {
+    const int64_t k = (b * pr.N + n) * pr.L + l;
+    const auto first = static_cast<std::ptrdiff_t>(ys.size());
+    for (int64_t i = tb.start[k]; i < tb.start[k + 1]; ++i) {  // y0 ascending (tap_before)
+      for (const int64_t y : {tb.taps[i].y0, tb.taps[i].y0 + 1}) {
+        if (y >= 0 && y < H && (static_cast<std::ptrdiff_t>(ys.size()) == first || ys.back() < y)) {
+          ys.push_back(y);
+        }
+      }
+    }
+    std::inplace_merge(ys.begin(), ys.begin() + first, ys.end());
+  }
+  ys.erase(std::unique(ys.begin(), ys.end()), ys.end());
+}
+
+template <typename T>
+ScatterPlan plan_scatter(const AggregationProblem& pr, const TapBuckets<T>& tb) {
   ScatterPlan plan;
+  std::vector<int64_t> ys;
   for (int64_t n = 0; n < pr.N; ++n) {
     for (int64_t l = 0; l < pr.L; ++l) {
-      const AggregationMap& m = pr.maps[n * pr.L + l];
-      for (int64_t y = 0; y < m.H; ++y) plan.rows.push_back({n, l, y});
+      touched_rows(pr, tb, n, l, ys);
+      for (const int64_t y : ys) plan.rows.push_back({n, l, y});
     }
   }
   const auto begin_of = [&](const ImageRow& r) {
@@ -207,33 +244,37 @@ ScatterPlan plan_scatter(const AggregationProblem& pr) {
   const auto end_of = [&](const ImageRow& r) { return begin_of(r) + pr.maps[r.n * pr.L + r.l].W; };
   std::stable_sort(plan.rows.begin(), plan.rows.end(),
                    [&](const ImageRow& a, const ImageRow& b) { return begin_of(a) < begin_of(b); });
-  int64_t covered = 0;  // dim-1 rows zeroed by the clusters so far
-  for (int64_t i = 0; i < static_cast<int64_t>(plan.rows.size());) {
+  const int64_t rows = static_cast<int64_t>(plan.rows.size());
+  const int64_t piece = std::max<int64_t>(1, kZeroPiece / std::max<int64_t>(pr.C, 1));  // rows of dim 1
+  int64_t covered = 0;  // dim-1 rows zeroed by the tasks so far
+  const auto zero_only_until = [&](int64_t end, int64_t at_row) {
+    for (; end - covered > piece; covered += piece) plan.clusters.push_back({covered, covered + piece, at_row, at_row});
+  };
+  for (int64_t i = 0; i < rows;) {
     int64_t j = i + 1, span_end = end_of(plan.rows[i]);
-    while (j < static_cast<int64_t>(plan.rows.size()) && begin_of(plan.rows[j]) < span_end) {
+    while (j < rows && begin_of(plan.rows[j]) < span_end) {
       span_end = std::max(span_end, end_of(plan.rows[j]));
       ++j;
     }
+    zero_only_until(begin_of(plan.rows[i]), i);
     plan.clusters.push_back({covered, span_end, i, j});
     covered = span_end;
     i = j;
   }
-  if (plan.clusters.empty()) {
-    plan.clusters.push_back({0, pr.F, 0, 0});
-  } else {
-    plan.clusters.back().zero_end = pr.F;
-  }
+  zero_only_until(pr.F, rows);
+  if (covered < pr.F) plan.clusters.push_back({covered, pr.F, rows, rows});
   return plan;
 }
 
+// The feature gradient (B, F, C), every element written. Needs B, F, C, A and P >= 1.
 template <typename T>
 void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, const T* grad_out, T* d_feats) {
   const int64_t A = pr.A, N = pr.N, L = pr.L, C = pr.C, G = pr.G, group = pr.C / pr.G;
   const T* weights = pr.weights.data_ptr<T>();
   const TapBuckets<T> tb = bucket_taps<T>(pr, maps);
-  const ScatterPlan plan = plan_scatter(pr);
+  const ScatterPlan plan = plan_scatter(pr, tb);
   const int64_t clusters = static_cast<int64_t>(plan.clusters.size());
-  const int64_t work = static_cast<int64_t>(tb.taps.size()) * C + pr.B * pr.F * C;
+  const int64_t work = saturating_add(saturating_mul(static_cast<int64_t>(tb.taps.size()), C), pr.B * pr.F * C);
   at::parallel_for(0, pr.B * clusters, grain_for(pr.B * clusters, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / clusters;
@@ -247,8 +288,9 @@ void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, 
         const auto weight_of = [&](const Tap<T>& t, int64_t, int64_t g, int j) {
           return weights[(t.e * L + row.l) * G + g] * t.w[j];
         };
-        scatter_row_taps(batch_grad + m.base + row.y * m.sY, m.sX, row.y, tb.taps.data(), tb.rows[bucket],
-                         grad_out + b * A * C, C, G, group, weight_of);
+        const auto [first, last] = tb.touching(bucket, row.y);
+        scatter_taps_on_row(batch_grad + m.base + row.y * m.sY, m.sX, row.y, tb.taps.data(), first, last,
+                            grad_out + b * A * C, C, G, group, weight_of);
       }
     }
   });
@@ -268,7 +310,11 @@ AggregationGradients backward_typed(const AggregationProblem& pr, const at::Tens
   }
   if (req.feats) {
     out.feats = empty_gradient_like(pr.feats);
-    backward_feats(pr, maps, go, out.feats.data_ptr<T>());
+    if (pr.A == 0 || pr.P == 0) {
+      out.feats.zero_();  // no location, no tap (and no per-(b, n) buckets for the declared sizes)
+    } else if (out.feats.numel() > 0) {
+      backward_feats(pr, maps, go, out.feats.data_ptr<T>());
+    }
   }
   return out;
 }

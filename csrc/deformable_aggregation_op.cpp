@@ -7,6 +7,7 @@
 
 #include <string>
 
+#include "checked_arithmetic.h"
 #include "deformable_aggregation.h"
 
 namespace detr3d_ops {
@@ -62,8 +63,8 @@ AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& 
     const int64_t n = k / p.L, l = k % p.L, H = shapes[2 * k], W = shapes[2 * k + 1], start = starts[k];
     TORCH_CHECK_VALUE(H >= 1 && W >= 1, "spatial_shape[", n, ", ", l, "]: expected (H, W) >= 1, got (", H, ", ",
                       W, ")");
-    // start + H * W <= F without overflow: every factor is first bounded by F.
-    TORCH_CHECK_VALUE(start >= 0 && start <= p.F && H <= p.F && W <= p.F && H * W <= p.F - start,
+    // start + H * W <= F in overflow-checked arithmetic (H, W <= F alone does not bound H * W to int64).
+    TORCH_CHECK_VALUE(rows_inside(start, H, W, p.F),
                       "scale_start_index[", n, ", ", l, "] = ", start, " with spatial_shape[", n, ", ", l, "] = (",
                       H, ", ", W, "): the map's H * W rows from row ", start,
                       " must lie inside mc_ms_feat's dim 1 (size ", p.F, ")");

@@ -1,0 +1,37 @@
+// Overflow-checked int64 arithmetic on sizes. PyTorch bounds a tensor's sizes only through its numel and
+// strides, and a dimension of size 0 lifts even that bound from the others (torch.empty(0, 2**62, 2**62) holds
+// nothing), so a product or sum of declared sizes, or of sizes and index values, may pass int64: signed overflow
+// is undefined behaviour, and a wrapped bound lets an out-of-bounds map through. Every such expression that
+// decides a bound goes through these, with the compiler's overflow builtins.
+#pragma once
+
+#include <cstdint>
+#include <limits>
+
+namespace detr3d_ops {
+
+// a * b, or INT64_MAX when it does not fit (a, b >= 0): for work estimates, where "huge" is all that matters.
+inline int64_t saturating_mul(int64_t a, int64_t b) {
+  int64_t product = 0;
+  return __builtin_mul_overflow(a, b, &product) ? std::numeric_limits<int64_t>::max() : product;
+}
+
+template <typename... Rest>
+inline int64_t saturating_mul(int64_t a, int64_t b, Rest... rest) {
+  return saturating_mul(saturating_mul(a, b), rest...);
+}
+
+// a + b, or INT64_MAX when it does not fit (a, b >= 0).
+inline int64_t saturating_add(int64_t a, int64_t b) {
+  int64_t sum = 0;
+  return __builtin_add_overflow(a, b, &sum) ? std::numeric_limits<int64_t>::max() : sum;
+}
+
+// Whether rows [start, start + H * W) lie inside [0, F), computed without wrapping.
+inline bool rows_inside(int64_t start, int64_t H, int64_t W, int64_t F) {
+  int64_t rows = 0, end = 0;
+  return start >= 0 && !__builtin_mul_overflow(H, W, &rows) && !__builtin_add_overflow(start, rows, &end) &&
+         end <= F;
+}
+
+}  // namespace detr3d_ops

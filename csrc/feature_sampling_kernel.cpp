@@ -24,6 +24,7 @@
 #include <vector>
 
 #include "bilinear_taps.h"
+#include "checked_arithmetic.h"
 #include "feature_sampling.h"
 
 namespace detr3d_ops {
@@ -188,6 +189,8 @@ class Projector {
   void project_rows(int64_t begin, int64_t end, bool* mask, std::vector<Entry<T>>& entries,
                     std::vector<size_t>& row_end, Scratch& scratch) const {
     constexpr int64_t kRows = 64;
+    row_end.resize(end - begin);
+    if (begin == end) return;  // (no rows: N may be a declared size with no matrix behind it, B = 0)
     const int64_t N = N_, P = P_, rows = std::min(kRows, end - begin);
     if (scratch.buffer.size() < static_cast<size_t>((3 + 5 * N) * rows * P)) {
       scratch.buffer.resize((3 + 5 * N) * rows * P);
@@ -195,7 +198,6 @@ class Projector {
     }
     scratch.cams.resize(N);
     std::vector<ProjectedPoints<T>>& cams = scratch.cams;
-    row_end.resize(end - begin);
     for (int64_t r0 = begin; r0 < end;) {
       const int64_t b = r0 / Q_, r1 = std::min({end, (b + 1) * Q_, r0 + kRows}), n = (r1 - r0) * P;
       T* x = scratch.buffer.data();  // the metric points, after pc_range's denormalisation
@@ -373,7 +375,7 @@ void forward_planes(const SamplingProblem& pr, const std::vector<Level>& levels,
   const int64_t N = pr.N, C = pr.C, Q = pr.Q, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const int64_t chunks = (C + kPlaneChunk - 1) / kPlaneChunk;
   const std::vector<const T*> data = level_data<T>(pr);
-  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  const int64_t work = saturating_mul(static_cast<int64_t>(geo.taps.size()), C);
   at::parallel_for(0, pr.B * chunks, grain_for(pr.B * chunks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t b = task / chunks, c_begin = (task % chunks) * kPlaneChunk;
@@ -435,7 +437,7 @@ void forward_channels_last(const SamplingProblem& pr, const std::vector<Level>& 
   const Projector<T> projector(pr);
   const T one = T(1);  // the masked average's coefficient (G = 1), the same on every level
   const int64_t level_stride = weights == nullptr ? 0 : G;
-  const int64_t work = pr.B * pr.Q * N * P * L * pr.C;
+  const int64_t work = saturating_mul(pr.B, pr.Q, N, P, L, pr.C);
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     std::vector<Entry<T>> entries;
     std::vector<size_t> row_end;
@@ -511,9 +513,11 @@ void backward_planes(const SamplingProblem& pr, const std::vector<Level>& levels
   std::vector<T> partial(want_sums ? chunks * taps * 3 : 0, T(0));  // (chunk, tap, 3)
   // A task owns the planes of one channel chunk of one (b, n, l) bucket; chunk-major order spreads the
   // heavy (large-level) tasks evenly over the threads' contiguous ranges.
-  int64_t work = taps * C;
-  for (const at::Tensor& f : pr.feats) work += want_feats ? f.numel() : 0;
-  const int64_t tasks = chunks * B * N * L;
+  int64_t work = saturating_mul(taps, C);
+  for (const at::Tensor& f : pr.feats) work = saturating_add(work, want_feats ? f.numel() : 0);
+  // Exact whenever it fits, which it does: B * N * C <= a level's numel, or one of them is 0 (and then so is the
+  // product, although B * N * L alone may pass int64 with C = 0).
+  const int64_t tasks = saturating_mul(B, N, L, chunks);
   at::parallel_for(0, tasks, grain_for(tasks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
       const int64_t chunk = task / (B * N * L), bucket = task % (B * N * L);
@@ -581,7 +585,7 @@ void backward_sums_channels_last(const SamplingProblem& pr, const std::vector<Le
                                  const Geometry<T>& geo, const T* go_bqc, TapSums<T>& sums) {
   const int64_t C = pr.C, L = pr.L, G = pr.G, group = pr.C / pr.G;
   const std::vector<const T*> data = level_data<T>(pr);
-  const int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
+  const int64_t work = saturating_mul(static_cast<int64_t>(geo.taps.size()), C);
   at::parallel_for(0, pr.B * pr.Q, grain_for(pr.B * pr.Q, work), [&](int64_t begin, int64_t end) {
     const std::vector<T> zeros(C, T(0));
     for (int64_t row = begin; row < end; ++row) {
@@ -616,8 +620,8 @@ void backward_feats_channels_last(const SamplingProblem& pr, const std::vector<L
     index_rows(geo.taps.data(), geo.bucket_start[bucket], geo.bucket_start[bucket + 1], levels[bucket % L].H,
                row_first[bucket]);
   }
-  int64_t work = static_cast<int64_t>(geo.taps.size()) * C;
-  for (const at::Tensor& f : pr.feats) work += f.numel();
+  int64_t work = saturating_mul(static_cast<int64_t>(geo.taps.size()), C);
+  for (const at::Tensor& f : pr.feats) work = saturating_add(work, f.numel());
   const int64_t tasks = B * N * rows_per_camera;
   at::parallel_for(0, tasks, grain_for(tasks, work), [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
@@ -738,7 +742,8 @@ std::tuple<at::Tensor, at::Tensor> forward_typed(const SamplingProblem& pr) {
   }
   const Geometry<T> geo = build_geometry<T>(pr, levels, mask.data_ptr<bool>());
   at::Tensor out_bcq = at::empty({pr.B, pr.C, pr.Q}, opts);
-  forward_planes(pr, levels, geo, out_bcq.data_ptr<T>());
+  // (With Q = 0 its B * C planes hold nothing, and B * C is bounded by no tensor when N = 0.)
+  if (out_bcq.numel() > 0) forward_planes(pr, levels, geo, out_bcq.data_ptr<T>());
   return {out_bcq.transpose(1, 2).contiguous(), mask};
 }
 

@@ -62,13 +62,14 @@ def deformable_aggregation(
 
     Computes in float32 or float64; float16/bfloat16 inputs are computed in float32 (Sparse4D's `.float()`).
     Gradients reach mc_ms_feat, sampling_location and weights, computed without atomics (bit-identical for
-    any thread count). Off the CPU it runs `detr3d_ops.aggregation_torch` (plain PyTorch, same semantics).
+    any thread count). Off the CPU it runs `detr3d_ops.aggregation_torch` (plain PyTorch, same semantics);
+    on meta tensors it gives the output's shape, dtype and device (and its gradients' in the backward).
     """
     mc_ms_feat, sampling_location, weights = (
         as_float32_if_low_precision(t) for t in (mc_ms_feat, sampling_location, weights)
     )
     check_aggregation_args(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights)
-    if mc_ms_feat.device.type != "cpu":
+    if not _has_op_kernels(mc_ms_feat.device):
         return aggregation_torch.deformable_aggregation(
             mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights
         )
@@ -84,6 +85,13 @@ def deformable_aggregation(
 
 
 deformable_aggregation_function = deformable_aggregation  # Sparse4D v3's name (`ops/__init__.py`)
+
+
+def _has_op_kernels(device: torch.device) -> bool:
+    """The op runs on CPU tensors, and on meta tensors as its fake kernel (shapes only: the values of the
+    integer tensors are not read, so the maps' bounds are checked only where the data is); tensors on any other
+    device (CUDA, ...) take the pure-PyTorch path, which reads those values."""
+    return device.type in ("cpu", "meta")
 
 
 class DeformableAggregationFunction:
@@ -160,11 +168,16 @@ def _flatten(levels: Sequence[torch.Tensor], name: str) -> list[torch.Tensor]:
                 f"{name}[{level}]: expected (bs, num_cams, C) = {tuple(levels[0].shape[:3])} like {name}[0], "
                 f"got {tuple(f.shape[:3])}"
             )
+        if f.shape[3] < 1 or f.shape[4] < 1:
+            raise ValueError(f"{name}[{level}]: expected H and W >= 1, got shape {tuple(f.shape)}")
     bs, N, C = levels[0].shape[:3]
-    # Per camera: level 0's pixels row-major, then level 1's, ...; each pixel a C-vector.
-    feat = torch.cat([f.flatten(3).transpose(2, 3) for f in levels], dim=2).reshape(bs, -1, C)
     sizes = [f.shape[3] * f.shape[4] for f in levels]
     rows_per_camera = sum(sizes)
+    # Per camera: level 0's pixels row-major, then level 1's, ...; each pixel a C-vector. (Sizes given in full:
+    # with bs = 0 or C = 0 a -1 would be ambiguous.)
+    feat = torch.cat([f.flatten(3).transpose(2, 3) for f in levels], dim=2).reshape(
+        bs, N * rows_per_camera, C
+    )
     level_start = [sum(sizes[:level]) for level in range(len(levels))]
     device = levels[0].device
     shapes = torch.tensor([[[f.shape[3], f.shape[4]] for f in levels]] * N, dtype=torch.int64, device=device)

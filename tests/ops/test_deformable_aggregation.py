@@ -12,6 +12,8 @@ Run with ``-s`` to see the largest forward/gradient errors against both referenc
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import sparse4d_reference as s4d  # tests/ is on sys.path
 import torch
@@ -24,6 +26,8 @@ from detr3d_ops import (
     feature_maps_format,
 )
 
+# the module (the package's attribute of that name is the function)
+aggregation_module = importlib.import_module("detr3d_ops.deformable_aggregation")
 F32, F64 = torch.float32, torch.float64
 RAW = torch.ops.detr3d_ops.deformable_aggregation
 RAW_BACKWARD = torch.ops.detr3d_ops.deformable_aggregation_backward
@@ -489,6 +493,8 @@ def test_pure_pytorch_path_matches_cuda_kernel(dtype):
 
 
 def test_non_cpu_device_runs_the_pure_pytorch_path(monkeypatch):
+    """Tensors on a device without the op's kernels (CUDA, ...) go to aggregation_torch: CPU tensors routed as
+    such a device's are."""
     calls = []
 
     def record(mc_ms_feat, spatial_shape, scale_start_index, sampling_location, weights):
@@ -497,10 +503,63 @@ def test_non_cpu_device_runs_the_pure_pytorch_path(monkeypatch):
             sampling_location.shape[0], sampling_location.shape[1], mc_ms_feat.shape[2]
         )
 
+    monkeypatch.setattr(aggregation_module, "_has_op_kernels", lambda device: False)
     monkeypatch.setattr(aggregation_torch, "deformable_aggregation", record)
-    args = [t.to("meta") for t in _raw_args(F32, seed=23)]
-    out = deformable_aggregation(*args)
-    assert calls == [torch.device("meta")] and out.device.type == "meta" and out.shape == (2, 6, 8)
+    out = deformable_aggregation(*_raw_args(F32, seed=23))
+    assert calls == [torch.device("cpu")] and out.shape == (2, 6, 8)
+
+
+def test_meta_tensors_give_shapes_and_gradient_shapes():
+    """On meta tensors (shape inference, e.g. building a model on the meta device) the op's fake kernel answers:
+    the output's and every gradient's shape, dtype and device, with and without autograd. (The pure-PyTorch
+    path cannot run there: it reads the integer tensors' values.)"""
+    args = [t.to("meta") for t in _raw_args(F32, seed=29)]
+    with torch.no_grad():
+        out = deformable_aggregation(*args)
+    assert out.device.type == "meta" and out.shape == (2, 6, 8) and out.dtype == F32
+    feat, shapes, starts, loc, w = (a.requires_grad_() if a.is_floating_point() else a for a in args)
+    out = deformable_aggregation(feat, shapes, starts, loc, w)
+    assert out.device.type == "meta" and out.shape == (2, 6, 8)
+    grads = torch.autograd.grad(out.sum(), (feat, loc, w))
+    assert [(g.shape, g.device.type, g.dtype) for g in grads] == [
+        (t.shape, "meta", F32) for t in (feat, loc, w)
+    ]
+    with pytest.raises(ValueError, match="weights"):  # the shape checks still run
+        deformable_aggregation(feat, shapes, starts, loc, w[..., :1, :])
+
+
+@pytest.mark.parametrize("empty", ["bs", "C"])
+def test_feature_maps_format_with_empty_batch_or_channels(empty):
+    """bs = 0 or C = 0: the flattened features keep their full shape (bs, rows, C) and the indices are those of
+    the non-empty problem; the op and the inverse accept them."""
+    bs, C = (0, 4) if empty == "bs" else (2, 0)
+    maps = make_levels(bs=bs, cams=3, C=C, seed=30)
+    feat, shapes, starts = feature_maps_format(maps)
+    rows = 3 * sum(h * w for h, w in LEVELS)
+    assert feat.shape == (bs, rows, C)
+    reference = feature_maps_format(make_levels(bs=1, cams=3, C=1, seed=30))
+    assert torch.equal(shapes, reference[1]) and torch.equal(starts, reference[2])
+    G = 2 if C else 1
+    out = deformable_aggregation(
+        feat, shapes, starts, make_locations(bs, 4, 2, 3), make_weights(bs, 4, 2, 3, G=G)
+    )
+    assert out.shape == (bs, 4, C)
+    back = feature_maps_format([feat, shapes, starts], inverse=True)
+    assert [tuple(t.shape) for t in back[0]] == [tuple(m.shape) for m in maps]
+
+
+@pytest.mark.parametrize("groups", [False, True])
+def test_feature_maps_format_refuses_empty_levels_by_name(groups):
+    maps = make_levels(bs=2, cams=3, C=4, seed=31)
+    maps[1] = maps[1][:, :, :, :0]  # H = 0
+    if groups:
+        with pytest.raises(ValueError, match=r"^feature_maps\[1\]\[1\]: expected H and W >= 1, got shape"):
+            feature_maps_format([make_levels(bs=2, cams=1, C=4, seed=32), maps])
+    else:
+        with pytest.raises(
+            ValueError, match=r"^feature_maps\[1\]: expected H and W >= 1, got shape \(2, 3, 4, 0, 10\)$"
+        ):
+            feature_maps_format(maps)
 
 
 # ---------------------------------------------------------------------------------------------------------

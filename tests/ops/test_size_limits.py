@@ -113,13 +113,20 @@ def test_map_bounds_at_the_int64_edges(case, entry):
             call(args)
 
 
+def _under_asan() -> bool:
+    """Whether this process runs with AddressSanitizer preloaded (.ci/sanitize): its shadow memory needs far more
+    address space than any limit here, and its allocator's quarantine keeps freed memory resident."""
+    return "libasan" in os.environ.get("LD_PRELOAD", "")
+
+
 def _run_isolated(
     code: str, address_space: int | None = None, timeout: float = 120
 ) -> subprocess.CompletedProcess:
     """Runs `code` in a fresh interpreter with this one's environment (and, when given, an address-space limit
-    in bytes), returning the finished process (a crash shows as a negative return code)."""
+    in bytes; not under AddressSanitizer), returning the finished process (a crash shows as a negative return
+    code)."""
     prologue = ""
-    if address_space is not None:
+    if address_space is not None and not _under_asan():
         prologue = (
             f"import resource; resource.setrlimit(resource.RLIMIT_AS, ({address_space}, {address_space}))\n"
         )
@@ -191,6 +198,8 @@ def test_backward_memory_grows_with_taps_not_declared_rows():
     """The issue's example: 4 MB of features (F = 1e6, C = 1), 6 cameras x 4 levels of (1e6, 1) maps that all
     overlap dim 1, 10 anchors of 13 points. The feature gradient (4 MB) and a plan for the rows the taps touch
     fit in well under 32 MB of peak RSS growth; a plan per declared row (24e6 rows) took about 1 GB."""
+    if _under_asan():
+        pytest.skip("peak RSS under AddressSanitizer's allocator is not the op's")
     proc = _run_isolated(
         """
         import resource, torch

@@ -1,5 +1,5 @@
-// Bilinear taps on channels-last maps, shared by the CPU kernels of feature_sampling and
-// deformable_aggregation: a sample's footprint on one map (a "tap": four offsets and weights, grid_sample's
+// Bilinear taps on channels-last maps, shared by the CPU kernels of feature_sampling, deformable_aggregation
+// and multi_scale_deformable_attention: a sample's footprint on one map (a "tap": four offsets and weights, grid_sample's
 // zeros padding), the loops that read a tap's four C-vectors per channel group (the forward's row sums, with
 // their prefetching, and the backward's sums), and the deterministic owner-writes feature gradient: one task
 // zeroes one gradient image row and gathers, in a fixed order, every tap that touches it, so no two tasks
@@ -70,6 +70,19 @@ inline Tap<T> bilinear_tap(T ix, T iy, int64_t e, int64_t q, const Map& m) {
   t.inside = corners_inside(t.x0, t.y0, m.W, m.H);
   t.offset = t.y0 * m.sY + t.x0 * m.sX;
   return t;
+}
+
+template <typename T>
+struct Pixel {
+  T x, y;
+};
+
+// The pixel coordinates (x W - 0.5, y H - 0.5) (pixel centres at integers) of a location loc = (x, y) in [0, 1]
+// of map `m`, as the CUDA kernels of Sparse4D and of multi-scale deformable attention compute them (a product,
+// then a difference; equal to grid_sample's at 2 loc - 1 up to rounding).
+template <typename T, typename Map>
+inline Pixel<T> unit_to_pixel(const T* loc, const Map& m) {
+  return {loc[0] * static_cast<T>(m.W) - T(0.5), loc[1] * static_cast<T>(m.H) - T(0.5)};
 }
 
 // The order of the taps of one bucket (one map): by row, column, entry. Total, so sorting is deterministic.

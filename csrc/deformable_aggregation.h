@@ -7,12 +7,9 @@
 #include <array>
 #include <vector>
 
-namespace detr3d_ops {
+#include "flat_maps.h"
 
-// One camera's map of one level inside the flattened features: rows [start, start + H * W) of dim 1.
-struct AggregationMap {
-  int64_t H = 0, W = 0, start = 0;
-};
+namespace detr3d_ops {
 
 // A checked problem: every tensor is on the CPU, contiguous, with one floating dtype; shapes agree, and every
 // map lies inside mc_ms_feat's dim 1 (maps may overlap).
@@ -20,7 +17,7 @@ struct AggregationProblem {
   at::Tensor feats;      // mc_ms_feat (B, F, C)
   at::Tensor locations;  // sampling_location (B, A, P, N, 2), (x, y) in [0, 1] of the image
   at::Tensor weights;    // (B, A, P, N, L, G)
-  std::vector<AggregationMap> maps;  // N * L, camera-major
+  std::vector<FlatMap> maps;  // N * L, camera-major: rows [start, start + H * W) of mc_ms_feat's dim 1
   int64_t B = 0, F = 0, C = 0, A = 0, P = 0, N = 0, L = 0, G = 1;
 };
 

@@ -29,7 +29,7 @@ struct Map {  // one camera's map of one level, channels last: pixel (y, x) at e
 
 std::vector<Map> describe_maps(const AggregationProblem& pr) {
   std::vector<Map> maps;
-  for (const AggregationMap& m : pr.maps) maps.push_back({m.H, m.W, m.W * pr.C, pr.C, m.start * pr.C});
+  for (const FlatMap& m : pr.maps) maps.push_back({m.H, m.W, m.W * pr.C, pr.C, m.start * pr.C});
   return maps;
 }
 
@@ -38,12 +38,11 @@ inline bool location_valid(const T* loc) {  // (x, y) strictly inside the image;
   return loc[0] > T(0) && loc[0] < T(1) && loc[1] > T(0) && loc[1] < T(1);
 }
 
-// The footprint of location (x, y) on map m: pixel coordinates as the CUDA kernel computes them.
+// The footprint of location (x, y) on map m.
 template <typename T>
 inline Tap<T> location_tap(const T* loc, int64_t e, int64_t q, const Map& m) {
-  const T ix = loc[0] * static_cast<T>(m.W) - T(0.5);
-  const T iy = loc[1] * static_cast<T>(m.H) - T(0.5);
-  return bilinear_tap(ix, iy, e, q, m);
+  const Pixel<T> px = unit_to_pixel(loc, m);
+  return bilinear_tap(px.x, px.y, e, q, m);
 }
 
 // The work of a pass over every (location, level) with C channels, for the parallel grain.
@@ -172,66 +171,12 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
   return tb;
 }
 
-// The owner-writes plan of one batch element's feature gradient (the same for every b). Each image row
-// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. Image rows sorted by that interval
-// and merged where they overlap form the tasks ("clusters"). A cluster zeroes the rows of dim 1 from the end of
-// the previous cluster (or 0) to its own end (the last one: to the end of dim 1, so rows no map covers are
-// zeroed too), then scatters its image rows in order. Without overlapping maps (feature_maps_format's layout)
-// every cluster is one image row.
-struct ImageRow {
-  int64_t n, l, y;
-};
-
-struct Cluster {
-  int64_t zero_begin, zero_end;  // rows of dim 1 this task zeroes
-  int64_t first_row, last_row;   // its image rows: plan.rows[first_row, last_row)
-};
-
-struct ScatterPlan {
-  std::vector<ImageRow> rows;
-  std::vector<Cluster> clusters;
-};
-
-ScatterPlan plan_scatter(const AggregationProblem& pr) {
-  ScatterPlan plan;
-  for (int64_t n = 0; n < pr.N; ++n) {
-    for (int64_t l = 0; l < pr.L; ++l) {
-      const AggregationMap& m = pr.maps[n * pr.L + l];
-      for (int64_t y = 0; y < m.H; ++y) plan.rows.push_back({n, l, y});
-    }
-  }
-  const auto begin_of = [&](const ImageRow& r) {
-    const AggregationMap& m = pr.maps[r.n * pr.L + r.l];
-    return m.start + r.y * m.W;
-  };
-  const auto end_of = [&](const ImageRow& r) { return begin_of(r) + pr.maps[r.n * pr.L + r.l].W; };
-  std::stable_sort(plan.rows.begin(), plan.rows.end(),
-                   [&](const ImageRow& a, const ImageRow& b) { return begin_of(a) < begin_of(b); });
-  int64_t covered = 0;  // dim-1 rows zeroed by the clusters so far
-  for (int64_t i = 0; i < static_cast<int64_t>(plan.rows.size());) {
-    int64_t j = i + 1, span_end = end_of(plan.rows[i]);
-    while (j < static_cast<int64_t>(plan.rows.size()) && begin_of(plan.rows[j]) < span_end) {
-      span_end = std::max(span_end, end_of(plan.rows[j]));
-      ++j;
-    }
-    plan.clusters.push_back({covered, span_end, i, j});
-    covered = span_end;
-    i = j;
-  }
-  if (plan.clusters.empty()) {
-    plan.clusters.push_back({0, pr.F, 0, 0});
-  } else {
-    plan.clusters.back().zero_end = pr.F;
-  }
-  return plan;
-}
-
 template <typename T>
 void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, const T* grad_out, T* d_feats) {
   const int64_t A = pr.A, N = pr.N, L = pr.L, C = pr.C, G = pr.G, group = pr.C / pr.G;
   const T* weights = pr.weights.data_ptr<T>();
   const TapBuckets<T> tb = bucket_taps<T>(pr, maps);
-  const ScatterPlan plan = plan_scatter(pr);
+  const ScatterPlan plan = plan_scatter(pr.maps, pr.F);
   const int64_t clusters = static_cast<int64_t>(plan.clusters.size());
   const int64_t work = static_cast<int64_t>(tb.taps.size()) * C + pr.B * pr.F * C;
   at::parallel_for(0, pr.B * clusters, grain_for(pr.B * clusters, work), [&](int64_t begin, int64_t end) {
@@ -241,11 +186,11 @@ void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, 
       T* batch_grad = d_feats + b * pr.F * C;
       std::memset(batch_grad + cl.zero_begin * C, 0, static_cast<size_t>((cl.zero_end - cl.zero_begin) * C) * sizeof(T));
       for (int64_t r = cl.first_row; r < cl.last_row; ++r) {
-        const ImageRow& row = plan.rows[r];
-        const int64_t bucket = (b * N + row.n) * L + row.l;
-        const Map& m = maps[row.n * L + row.l];
+        const ImageRow& row = plan.rows[r];  // row.map = n * L + l
+        const int64_t bucket = b * N * L + row.map, l = row.map % L;
+        const Map& m = maps[row.map];
         const auto weight_of = [&](const Tap<T>& t, int64_t, int64_t g, int j) {
-          return weights[(t.e * L + row.l) * G + g] * t.w[j];
+          return weights[(t.e * L + l) * G + g] * t.w[j];
         };
         scatter_row_taps(batch_grad + m.base + row.y * m.sY, m.sX, row.y, tb.taps.data(), tb.rows[bucket],
                          grad_out + b * A * C, C, G, group, weight_of);

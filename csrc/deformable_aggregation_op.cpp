@@ -18,23 +18,6 @@ void check_floating(const at::Tensor& t, const char* name, at::ScalarType dtype)
   TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
 }
 
-// The values of an int32 / int64 CPU tensor, in memory order of its contiguous form.
-std::vector<int64_t> integer_values(const at::Tensor& t, const char* name) {
-  TORCH_CHECK_TYPE(t.scalar_type() == at::kInt || t.scalar_type() == at::kLong, name,
-                   ": expected an integer tensor (int32 or int64), got ", t.scalar_type());
-  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
-  const at::Tensor c = t.contiguous();
-  std::vector<int64_t> out(c.numel());
-  if (c.scalar_type() == at::kInt) {
-    const int32_t* p = c.data_ptr<int32_t>();
-    for (int64_t i = 0; i < c.numel(); ++i) out[i] = p[i];
-  } else {
-    const int64_t* p = c.data_ptr<int64_t>();
-    for (int64_t i = 0; i < c.numel(); ++i) out[i] = p[i];
-  }
-  return out;
-}
-
 AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& spatial_shape,
                                 const at::Tensor& scale_start_index, const at::Tensor& sampling_location,
                                 const at::Tensor& weights) {
@@ -62,8 +45,7 @@ AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& 
     const int64_t n = k / p.L, l = k % p.L, H = shapes[2 * k], W = shapes[2 * k + 1], start = starts[k];
     TORCH_CHECK_VALUE(H >= 1 && W >= 1, "spatial_shape[", n, ", ", l, "]: expected (H, W) >= 1, got (", H, ", ",
                       W, ")");
-    // start + H * W <= F without overflow: every factor is first bounded by F.
-    TORCH_CHECK_VALUE(start >= 0 && start <= p.F && H <= p.F && W <= p.F && H * W <= p.F - start,
+    TORCH_CHECK_VALUE(map_fits(H, W, start, p.F),
                       "scale_start_index[", n, ", ", l, "] = ", start, " with spatial_shape[", n, ", ", l, "] = (",
                       H, ", ", W, "): the map's H * W rows from row ", start,
                       " must lie inside mc_ms_feat's dim 1 (size ", p.F, ")");

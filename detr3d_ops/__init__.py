@@ -3,7 +3,8 @@
 `feature_sampling` projects 3D reference points into every camera, masks projections behind or outside the
 images, bilinearly samples every FPN level and averages or weight-sums the samples, in one C++ op with a
 hand-written, deterministic backward. `reference.feature_sampling` is the plain grid_sample chain it replaces.
-`deformable_aggregation` is Sparse4D's multi-camera, multi-level aggregation on the same machinery.
+`deformable_aggregation` is Sparse4D's multi-camera, multi-level aggregation on the same machinery, and
+`multi_scale_deformable_attention` Deformable DETR's / BEVFormer's (drop-ins for mmcv in `detr3d_ops.msda`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from detr3d_ops.deformable_aggregation import (
     deformable_aggregation_function,
     feature_maps_format,
 )
+from detr3d_ops.msda import multi_scale_deformable_attention
 from detr3d_ops.shared import SharedFeatures
 
 __all__ = [
@@ -34,6 +36,7 @@ __all__ = [
     "deformable_aggregation_function",
     "feature_maps_format",
     "feature_sampling",
+    "multi_scale_deformable_attention",
     "reference",
 ]
 

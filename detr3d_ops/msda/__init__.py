@@ -1,0 +1,28 @@
+"""Multi-scale deformable attention (Deformable DETR, eq. 3; BEVFormer, DINO, ...) as a fused CPU op.
+
+`multi_scale_deformable_attention` is the op (also `detr3d_ops.multi_scale_deformable_attention`);
+`reference` holds the pure-PyTorch paths (mmcv's, the oracle and baseline; and the kernel's rule, which runs
+off the CPU). The mmcv / BEVFormer drop-ins (`detr3d_ops.msda.mmcv`) are importable from here:
+
+    from detr3d_ops.msda import multi_scale_deformable_attn_pytorch   # instead of mmcv.ops.multi_scale_deform_attn's
+"""
+
+from __future__ import annotations
+
+from detr3d_ops.msda import reference
+from detr3d_ops.msda.mmcv import (
+    MultiScaleDeformableAttnFunction,
+    MultiScaleDeformableAttnFunction_fp16,
+    MultiScaleDeformableAttnFunction_fp32,
+    multi_scale_deformable_attn_pytorch,
+)
+from detr3d_ops.msda.op import multi_scale_deformable_attention
+
+__all__ = [
+    "MultiScaleDeformableAttnFunction",
+    "MultiScaleDeformableAttnFunction_fp16",
+    "MultiScaleDeformableAttnFunction_fp32",
+    "multi_scale_deformable_attention",
+    "multi_scale_deformable_attn_pytorch",
+    "reference",
+]

@@ -107,14 +107,14 @@ def multi_scale_deformable_attn_pytorch(
         raise TypeError(
             f"value_spatial_shapes: expected a torch.Tensor (num_levels, 2), got {type(value_spatial_shapes).__name__}"
         )
-    if value_spatial_shapes.is_floating_point() or value_spatial_shapes.dim() != 2:
-        raise ValueError(
-            "value_spatial_shapes: expected an integer tensor (num_levels, 2), got "
-            f"{value_spatial_shapes.dtype} of shape {tuple(value_spatial_shapes.shape)}"
+    shapes = value_spatial_shapes
+    if shapes.dtype not in (torch.int32, torch.int64):
+        raise TypeError(
+            f"value_spatial_shapes: expected an integer tensor (int32 or int64), got {shapes.dtype}"
         )
-    sizes = (
-        value_spatial_shapes.prod(-1) if value_spatial_shapes.shape[-1] == 2 else value_spatial_shapes[:, 0]
-    )
+    if shapes.dim() != 2 or shapes.shape[1] != 2:
+        raise ValueError(f"value_spatial_shapes: expected shape (num_levels, 2), got {tuple(shapes.shape)}")
+    sizes = shapes[:, 0] * shapes[:, 1]
     if isinstance(value, torch.Tensor) and value.dim() == 4 and int(sizes.sum()) != value.shape[1]:
         raise ValueError(
             f"value_spatial_shapes: the levels' H * W sum to {int(sizes.sum())}, expected value's num_keys = "

@@ -45,8 +45,10 @@ def test_pytorch_function_drop_in_refuses_levels_not_covering_value():
     value, shapes, _, loc, w = make_problem(F64, seed=31)
     with pytest.raises(ValueError, match="value_spatial_shapes"):
         multi_scale_deformable_attn_pytorch(value[:, 1:], shapes, loc, w)
-    with pytest.raises(ValueError, match="value_spatial_shapes"):
+    with pytest.raises(TypeError, match="value_spatial_shapes"):
         multi_scale_deformable_attn_pytorch(value, shapes.float(), loc, w)
+    with pytest.raises(ValueError, match="value_spatial_shapes"):
+        multi_scale_deformable_attn_pytorch(value, shapes.flatten(), loc, w)
     with pytest.raises(TypeError, match="value_spatial_shapes"):
         multi_scale_deformable_attn_pytorch(value, [[6, 9]], loc, w)
 

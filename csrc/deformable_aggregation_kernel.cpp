@@ -20,6 +20,7 @@
 
 #include "bilinear_taps.h"
 #include "checked_arithmetic.h"
+#include "flat_map_scatter.h"
 #include "deformable_aggregation.h"
 
 namespace detr3d_ops {
@@ -31,7 +32,7 @@ struct Map {  // one camera's map of one level, channels last: pixel (y, x) at e
 
 std::vector<Map> describe_maps(const AggregationProblem& pr) {
   std::vector<Map> maps;
-  for (const AggregationMap& m : pr.maps) maps.push_back({m.H, m.W, m.W * pr.C, pr.C, m.start * pr.C});
+  for (const FlatMap& m : pr.maps) maps.push_back({m.H, m.W, m.W * pr.C, pr.C, m.start * pr.C});
   return maps;
 }
 
@@ -40,12 +41,11 @@ inline bool location_valid(const T* loc) {  // (x, y) strictly inside the image;
   return loc[0] > T(0) && loc[0] < T(1) && loc[1] > T(0) && loc[1] < T(1);
 }
 
-// The footprint of location (x, y) on map m: pixel coordinates as the CUDA kernel computes them.
+// The footprint of location (x, y) on map m.
 template <typename T>
 inline Tap<T> location_tap(const T* loc, int64_t e, int64_t q, const Map& m) {
-  const T ix = loc[0] * static_cast<T>(m.W) - T(0.5);
-  const T iy = loc[1] * static_cast<T>(m.H) - T(0.5);
-  return bilinear_tap(ix, iy, e, q, m);
+  const Pixel<T> px = unit_to_pixel(loc, m);
+  return bilinear_tap(px.x, px.y, e, q, m);
 }
 
 // The work of a pass over every (location, level) with C channels, for the parallel grain.
@@ -131,22 +131,7 @@ void backward_locations_weights(const AggregationProblem& pr, const std::vector<
   });
 }
 
-// Every counting location's tap on every level, in (b, n, l) buckets sorted by tap_before.
-template <typename T>
-struct TapBuckets {
-  std::vector<Tap<T>> taps;
-  std::vector<int64_t> start;  // B * N * L + 1
-
-  // The taps of bucket k touching image row y (those with y0 = y - 1 or y0 = y): [first, last) of `taps`.
-  std::pair<int64_t, int64_t> touching(int64_t k, int64_t y) const {
-    const auto y0_below = [](const Tap<T>& t, int64_t row) { return t.y0 < row; };
-    const auto begin = taps.begin() + start[k], end = taps.begin() + start[k + 1];
-    const auto first = std::lower_bound(begin, end, y - 1, y0_below);
-    const auto last = std::lower_bound(first, end, y + 1, y0_below);
-    return {first - taps.begin(), last - taps.begin()};
-  }
-};
-
+// Every counting location's tap on every level, in (b, n, l) buckets (flat_map_scatter.h) sorted by tap_before.
 template <typename T>
 TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& maps) {
   const int64_t B = pr.B, A = pr.A, P = pr.P, N = pr.N, L = pr.L;
@@ -179,100 +164,13 @@ TapBuckets<T> bucket_taps(const AggregationProblem& pr, const std::vector<Map>& 
   return tb;
 }
 
-// The owner-writes plan of one batch element's feature gradient (the same for every b). Each image row
-// (n, l, y) of a map covers rows [start + y W, start + (y + 1) W) of dim 1. The image rows some tap touches
-// (in any batch element), sorted by that interval and merged where they overlap, form the scatter tasks
-// ("clusters"): a cluster zeroes the rows of dim 1 from the end of the previous task to its own end, then
-// scatters its image rows in order. Rows no tap touches are only zeroed: a gap longer than kZeroPiece elements
-// becomes zero-only tasks of that size (its rest goes to the next task), and so do the rows after the last
-// cluster, to the end of dim 1. The plan thus holds at most two image rows per tap and one task per kZeroPiece
-// elements of the gradient: its memory grows with the taps and the tensor, never with the maps' declared
-// sizes (overlapping maps may declare dim 1 many times over). An element of dim 1 receives the taps of the
-// image rows covering it, which overlap there and so share a cluster, in (interval start, n, l, y) order.
-struct ImageRow {
-  int64_t n, l, y;
-};
-
-struct Cluster {
-  int64_t zero_begin, zero_end;  // rows of dim 1 this task zeroes
-  int64_t first_row, last_row;   // its image rows: plan.rows[first_row, last_row) (none for zero-only tasks)
-};
-
-struct ScatterPlan {
-  std::vector<ImageRow> rows;
-  std::vector<Cluster> clusters;
-};
-
-constexpr int64_t kZeroPiece = int64_t{1} << 16;  // elements a zero-only task zeroes (256 KiB of float32)
-
-// The image rows of map (n, l) that a tap of some batch element touches (its y0 and y0 + 1 inside the map):
-// ascending, each once.
-template <typename T>
-void touched_rows(const AggregationProblem& pr, const TapBuckets<T>& tb, int64_t n, int64_t l,
-                  std::vector<int64_t>& ys) {
-  const int64_t H = pr.maps[n * pr.L + l].H;
-  ys.clear();
-  for (int64_t b = 0; b < pr.B; ++b) {
-    const int64_t k = (b * pr.N + n) * pr.L + l;
-    const auto first = static_cast<std::ptrdiff_t>(ys.size());
-    for (int64_t i = tb.start[k]; i < tb.start[k + 1]; ++i) {  // y0 ascending (tap_before)
-      for (const int64_t y : {tb.taps[i].y0, tb.taps[i].y0 + 1}) {
-        if (y >= 0 && y < H && (static_cast<std::ptrdiff_t>(ys.size()) == first || ys.back() < y)) {
-          ys.push_back(y);
-        }
-      }
-    }
-    std::inplace_merge(ys.begin(), ys.begin() + first, ys.end());
-  }
-  ys.erase(std::unique(ys.begin(), ys.end()), ys.end());
-}
-
-template <typename T>
-ScatterPlan plan_scatter(const AggregationProblem& pr, const TapBuckets<T>& tb) {
-  ScatterPlan plan;
-  std::vector<int64_t> ys;
-  for (int64_t n = 0; n < pr.N; ++n) {
-    for (int64_t l = 0; l < pr.L; ++l) {
-      touched_rows(pr, tb, n, l, ys);
-      for (const int64_t y : ys) plan.rows.push_back({n, l, y});
-    }
-  }
-  const auto begin_of = [&](const ImageRow& r) {
-    const AggregationMap& m = pr.maps[r.n * pr.L + r.l];
-    return m.start + r.y * m.W;
-  };
-  const auto end_of = [&](const ImageRow& r) { return begin_of(r) + pr.maps[r.n * pr.L + r.l].W; };
-  std::stable_sort(plan.rows.begin(), plan.rows.end(),
-                   [&](const ImageRow& a, const ImageRow& b) { return begin_of(a) < begin_of(b); });
-  const int64_t rows = static_cast<int64_t>(plan.rows.size());
-  const int64_t piece = std::max<int64_t>(1, kZeroPiece / std::max<int64_t>(pr.C, 1));  // rows of dim 1
-  int64_t covered = 0;  // dim-1 rows zeroed by the tasks so far
-  const auto zero_only_until = [&](int64_t end, int64_t at_row) {
-    for (; end - covered > piece; covered += piece) plan.clusters.push_back({covered, covered + piece, at_row, at_row});
-  };
-  for (int64_t i = 0; i < rows;) {
-    int64_t j = i + 1, span_end = end_of(plan.rows[i]);
-    while (j < rows && begin_of(plan.rows[j]) < span_end) {
-      span_end = std::max(span_end, end_of(plan.rows[j]));
-      ++j;
-    }
-    zero_only_until(begin_of(plan.rows[i]), i);
-    plan.clusters.push_back({covered, span_end, i, j});
-    covered = span_end;
-    i = j;
-  }
-  zero_only_until(pr.F, rows);
-  if (covered < pr.F) plan.clusters.push_back({covered, pr.F, rows, rows});
-  return plan;
-}
-
 // The feature gradient (B, F, C), every element written. Needs B, F, C, A and P >= 1.
 template <typename T>
 void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, const T* grad_out, T* d_feats) {
   const int64_t A = pr.A, N = pr.N, L = pr.L, C = pr.C, G = pr.G, group = pr.C / pr.G;
   const T* weights = pr.weights.data_ptr<T>();
   const TapBuckets<T> tb = bucket_taps<T>(pr, maps);
-  const ScatterPlan plan = plan_scatter(pr, tb);
+  const ScatterPlan plan = plan_scatter(pr.maps, tb.touched_rows(pr.maps), pr.F, C);
   const int64_t clusters = static_cast<int64_t>(plan.clusters.size());
   const int64_t work = saturating_add(saturating_mul(static_cast<int64_t>(tb.taps.size()), C), pr.B * pr.F * C);
   at::parallel_for(0, pr.B * clusters, grain_for(pr.B * clusters, work), [&](int64_t begin, int64_t end) {
@@ -282,11 +180,11 @@ void backward_feats(const AggregationProblem& pr, const std::vector<Map>& maps, 
       T* batch_grad = d_feats + b * pr.F * C;
       std::memset(batch_grad + cl.zero_begin * C, 0, static_cast<size_t>((cl.zero_end - cl.zero_begin) * C) * sizeof(T));
       for (int64_t r = cl.first_row; r < cl.last_row; ++r) {
-        const ImageRow& row = plan.rows[r];
-        const int64_t bucket = (b * N + row.n) * L + row.l;
-        const Map& m = maps[row.n * L + row.l];
+        const ImageRow& row = plan.rows[r];  // row.map = n * L + l
+        const int64_t bucket = b * N * L + row.map, l = row.map % L;
+        const Map& m = maps[row.map];
         const auto weight_of = [&](const Tap<T>& t, int64_t, int64_t g, int j) {
-          return weights[(t.e * L + row.l) * G + g] * t.w[j];
+          return weights[(t.e * L + l) * G + g] * t.w[j];
         };
         const auto [first, last] = tb.touching(bucket, row.y);
         scatter_taps_on_row(batch_grad + m.base + row.y * m.sY, m.sX, row.y, tb.taps.data(), first, last,

@@ -7,7 +7,6 @@
 
 #include <string>
 
-#include "checked_arithmetic.h"
 #include "deformable_aggregation.h"
 
 namespace detr3d_ops {
@@ -17,23 +16,6 @@ void check_floating(const at::Tensor& t, const char* name, at::ScalarType dtype)
   TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected dtype ", dtype, " like mc_ms_feat, got ",
                    t.scalar_type());
   TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
-}
-
-// The values of an int32 / int64 CPU tensor, in memory order of its contiguous form.
-std::vector<int64_t> integer_values(const at::Tensor& t, const char* name) {
-  TORCH_CHECK_TYPE(t.scalar_type() == at::kInt || t.scalar_type() == at::kLong, name,
-                   ": expected an integer tensor (int32 or int64), got ", t.scalar_type());
-  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got device ", t.device());
-  const at::Tensor c = t.contiguous();
-  std::vector<int64_t> out(c.numel());
-  if (c.scalar_type() == at::kInt) {
-    const int32_t* p = c.data_ptr<int32_t>();
-    for (int64_t i = 0; i < c.numel(); ++i) out[i] = p[i];
-  } else {
-    const int64_t* p = c.data_ptr<int64_t>();
-    for (int64_t i = 0; i < c.numel(); ++i) out[i] = p[i];
-  }
-  return out;
 }
 
 AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& spatial_shape,
@@ -63,8 +45,8 @@ AggregationProblem make_problem(const at::Tensor& mc_ms_feat, const at::Tensor& 
     const int64_t n = k / p.L, l = k % p.L, H = shapes[2 * k], W = shapes[2 * k + 1], start = starts[k];
     TORCH_CHECK_VALUE(H >= 1 && W >= 1, "spatial_shape[", n, ", ", l, "]: expected (H, W) >= 1, got (", H, ", ",
                       W, ")");
-    // start + H * W <= F in overflow-checked arithmetic (H, W <= F alone does not bound H * W to int64).
-    TORCH_CHECK_VALUE(rows_inside(start, H, W, p.F),
+    // start + H * W <= F, decided without overflow (flat_maps.h).
+    TORCH_CHECK_VALUE(map_fits(H, W, start, p.F),
                       "scale_start_index[", n, ", ", l, "] = ", start, " with spatial_shape[", n, ", ", l, "] = (",
                       H, ", ", W, "): the map's H * W rows from row ", start,
                       " must lie inside mc_ms_feat's dim 1 (size ", p.F, ")");

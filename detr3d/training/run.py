@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from detr3d.config import CONFIG_NAME, Config, load_config, save_config, threads_to_use
+from detr3d_ops._messages import shown
 from detr3d.datasets.build import build_dataset
 from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.detector import Detr3D, build_model
@@ -47,6 +49,19 @@ def resume_config(out: str | Path, overrides: list[str]) -> Config:
     return config
 
 
+def _check_batch_fits_in_memory(batch_size: int, dataset: Any) -> None:
+    """Refuse a batch whose images alone exceed the machine's memory: it could never be collected (the sample
+    stream is endless, so a batch larger than the split is fine, but 2**62 samples were collected forever)."""
+    images = dataset[0]["images"]
+    batch_bytes = batch_size * images.numel() * images.element_size()
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if batch_bytes > memory:
+        raise ValueError(
+            f"train.batch_size: {shown(batch_size)} samples of {images.numel() * images.element_size() / 2**20:.1f} "
+            f"MiB of images each need more than this machine's {memory / 2**30:.0f} GiB of memory"
+        )
+
+
 def run_training(
     config: Config, resume: bool = False, quiet: bool = False
 ) -> tuple[Detr3D, dict[str, Any], Config]:
@@ -60,12 +75,7 @@ def run_training(
     if quiet:
         cfg = dataclasses.replace(cfg, progress=False)
     dataset = build_dataset(config.data, config.model.normalization, seed=cfg.seed)
-    # a batch larger than the split would repeat samples (and a huge one would never be collected)
-    if cfg.batch_size > len(dataset):
-        raise ValueError(
-            f"train.batch_size: expected at most the {len(dataset)} samples of the training split, "
-            f"got {cfg.batch_size}"
-        )
+    _check_batch_fits_in_memory(cfg.batch_size, dataset)
     if config.run.epochs is not None:
         cfg = dataclasses.replace(
             cfg, total_steps=max(1, math.ceil(config.run.epochs * len(dataset) / cfg.batch_size))

@@ -13,7 +13,6 @@ from typing import Any
 import torch
 
 from detr3d.config import CONFIG_NAME, Config, load_config, save_config, threads_to_use
-from detr3d_ops._messages import shown
 from detr3d.datasets.build import build_dataset
 from detr3d.datasets.transforms import TrainAugmentation
 from detr3d.models.detector import Detr3D, build_model
@@ -22,6 +21,7 @@ from detr3d.training.budget import seconds_per_step
 from detr3d.training.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint, resolve_device
 from detr3d.training.logs import summary_writer
 from detr3d.training.loop import train
+from detr3d_ops._messages import shown
 
 __all__ = ["resume_config", "run_training"]
 

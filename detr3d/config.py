@@ -236,7 +236,9 @@ class DataConfig:
     the synthetic splits (None: all); ``cbgs`` class-balanced grouping and sampling of the training
     split (mmdet3d's ``CBGSDataset``: every class as frequent as the most frequent one, by duplicating
     samples); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
-    undecodable ones (counted, with a warning) instead of stopping with an error.
+    undecodable ones (counted, with a warning) instead of stopping with an error; ``render_cache_mb``
+    the MiB of rendered samples the synthetic dataset keeps in memory per split and process (0: none;
+    `detr3d.datasets.synthetic.cache`).
     """
 
     dataset: str = "synthetic"
@@ -249,9 +251,18 @@ class DataConfig:
     val_samples: int | None = None
     cbgs: bool = False
     skip_bad_samples: bool = False
+    render_cache_mb: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.dataset in DATASETS, "dataset", f"one of {DATASETS}", self.dataset)
+        _check(
+            _is_number(self.render_cache_mb) and self.render_cache_mb >= 0,
+            "render_cache_mb",
+            "a non-negative number of MiB",
+            self.render_cache_mb,
+        )
+        if self.render_cache_mb and self.dataset != "synthetic":
+            raise ValueError("render_cache_mb: only the synthetic dataset renders; set it to 0 with nuscenes")
         if self.image_scale is not None and not (math.isfinite(self.image_scale) and self.image_scale > 0):
             raise ValueError(f"image_scale: expected a positive number or null, got {self.image_scale!r}")
         for name in ("num_samples", "val_samples"):

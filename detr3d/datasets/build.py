@@ -45,4 +45,5 @@ def _split(data: DataConfig, normalization: str, val: bool, seed: int) -> Any:
         image_scale=data.image_scale or DEFAULT_SYNTHETIC_SCALE,
         seed=seed,
         normalization=normalization,
+        cache_mb=data.render_cache_mb,
     )

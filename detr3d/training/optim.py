@@ -16,7 +16,14 @@ __all__ = ["base_lr", "build_optimizer", "build_scheduler", "lr_at", "restart_sc
 
 def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     """AdamW over the trainable parameters: group "backbone" (``model.backbone``) at ``lr * backbone_lr_mult``,
-    group "rest" at ``lr``; weight decay on every parameter, as the original config."""
+    group "rest" at ``lr``; weight decay on every parameter, as the original config.
+
+    The fused kernel (one call per parameter instead of about ten elementwise ops): on CPU PyTorch would
+    take the per-op loop, measured 2.5x slower for the demo's 214 tensors at 1 thread and 5x at 2 threads
+    on a loaded 2-core machine. It rounds differently from the loop (updates differ by ~1e-7 of their
+    norm per step, docs/training_speed.md). It reads a gradient in its parameter's memory layout, which
+    autograd's gradients always have (a channels-last weight gets a channels-last gradient).
+    """
     backbone = getattr(model, "backbone", None)
     backbone_ids = {id(p) for p in backbone.parameters()} if backbone is not None else set()
     params = [p for p in model.parameters() if p.requires_grad]
@@ -25,7 +32,7 @@ def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     groups = [{"params": rest, "lr": cfg.lr, "name": "rest"}]
     if bb:
         groups.append({"params": bb, "lr": cfg.lr * cfg.backbone_lr_mult, "name": "backbone"})
-    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 
 def base_lr(group: Mapping[str, Any], cfg: TrainConfig) -> float:

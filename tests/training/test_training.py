@@ -268,3 +268,46 @@ def test_photometric_keeps_padding_and_is_deterministic():
     torch.testing.assert_close(same, batch["images"], atol=1e-4, rtol=0)
     augmented = TrainAugmentation.default()(batch, torch.Generator().manual_seed(0))
     assert augmented["images"].shape == batch["images"].shape and augmented["gt_boxes"] is batch["gt_boxes"]
+
+
+def test_the_optimizer_is_fused_adamw_as_written_from_its_formula():
+    """build_optimizer's AdamW (the fused kernel) against AdamW written out (Loshchilov & Hutter,
+    decoupled weight decay, bias-corrected moments) on the gradients of real training steps: every
+    parameter, channels-last conv weights included, to float rounding."""
+    model = _tiny_model()
+    cfg = _cfg(lr=1e-3, weight_decay=0.01, backbone_lr_mult=0.5)
+    optimizer = build_optimizer(model, cfg)
+    assert all(group["fused"] for group in optimizer.param_groups)
+    assert any(
+        p.dim() == 4 and p.is_contiguous(memory_format=torch.channels_last) and not p.is_contiguous()
+        for p in model.parameters()
+    )
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    lrs = [group["lr"] for group in optimizer.param_groups for _ in group["params"]]
+    expected = [p.detach().double().clone() for p in params]
+    m = [torch.zeros_like(e) for e in expected]
+    v = [torch.zeros_like(e) for e in expected]
+    steps = [0] * len(params)  # AdamW counts the steps of each parameter that had a gradient
+    batch = collate([SyntheticNuScenes("train", num_samples=1, image_scale=SCALE)[0]])
+    torch.manual_seed(0)
+    for _ in range(3):
+        outputs = model(batch["images"], batch["lidar2img"], batch["image_size"])
+        loss = sum(o["cls_logits"].square().mean() + o["box_code"].square().mean() for o in outputs)
+        loss = loss + outputs[-1]["dense_logits"].square().mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        for i, p in enumerate(params):
+            if p.grad is None:
+                continue
+            g, steps[i] = p.grad.double(), steps[i] + 1
+            step = steps[i]
+            expected[i] *= 1 - lrs[i] * cfg.weight_decay
+            m[i] = beta1 * m[i] + (1 - beta1) * g
+            v[i] = beta2 * v[i] + (1 - beta2) * g * g
+            m_hat, v_hat = m[i] / (1 - beta1**step), v[i] / (1 - beta2**step)
+            expected[i] -= lrs[i] * m_hat / (v_hat.sqrt() + eps)
+        optimizer.step()
+        for p, e in zip(params, expected, strict=True):
+            assert float((p.detach().double() - e).abs().max()) <= 1e-6 * (float(e.abs().max()) + 1.0)
+    assert sum(steps) > 2.5 * len(params)  # nearly every parameter was updated at every step

@@ -7,6 +7,7 @@ given index is bit-identical on every call and in every worker.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 from collections.abc import Sequence
@@ -19,6 +20,7 @@ from detr3d.boxes import PC_RANGE
 from detr3d.classes import ATTRIBUTES, CLASSES, attribute_from_speed
 from detr3d.datasets.rig import CAM_NAMES, camera_rig
 from detr3d.datasets.sample import normalize_images, resolve_normalization
+from detr3d.datasets.synthetic.cache import CachedRender, RenderCache
 from detr3d.datasets.synthetic.render import render, rig_cameras
 from detr3d.datasets.synthetic.scene import FRAME_DT_US, Scene, ego_to_global, frame_boxes, generate_scene
 
@@ -52,7 +54,9 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
 
     ``split`` "train" or "val" (disjoint random streams); ``num_samples`` defaults to 700 / 150;
     ``image_scale`` resizes 1600x900 (0.14 -> 224x126, padded to 224x128); samples ``i`` with the same
-    ``i // samples_per_scene`` form one scene, frames 0.5 s apart.
+    ``i // samples_per_scene`` form one scene, frames 0.5 s apart; ``cache_mb`` MiB of renders are kept
+    in memory (`RenderCache`: uint8 pictures + annotations, 0.26 MB per sample at scale 0.1), so later
+    visits of a kept index skip the rendering and give the same sample bit for bit; 0 keeps none.
     """
 
     def __init__(
@@ -63,6 +67,7 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
         seed: int = 0,
         samples_per_scene: int = 10,
         normalization: str | Sequence[Any] = "pytorch",
+        cache_mb: float = 0.0,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"split: expected one of {tuple(SPLITS)}, got {split!r}")
@@ -84,12 +89,19 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
             or samples_per_scene < 1
         ):
             raise ValueError(f"samples_per_scene: expected a positive int, got {samples_per_scene!r}")
+        if (
+            isinstance(cache_mb, bool)
+            or not isinstance(cache_mb, int | float)
+            or not (math.isfinite(cache_mb) and cache_mb >= 0)
+        ):
+            raise ValueError(f"cache_mb: expected a non-negative finite number of MiB, got {cache_mb!r}")
         self.split, self.num_samples, self.image_scale = split, int(num_samples), float(image_scale)
         self.seed, self.samples_per_scene = int(seed), int(samples_per_scene)
         self.normalization = resolve_normalization(normalization)
         self.rig = camera_rig(self.image_scale)
         self._cams = rig_cameras(self.rig)
         self.lidar2img = torch.from_numpy(self.rig.lidar2img.astype(np.float32))
+        self.cache = RenderCache(int(cache_mb * 2**20))
 
     def normalize(self, raw: np.ndarray, padded: tuple[int, int]) -> torch.Tensor:
         """uint8 RGB (N, h, w, 3) -> float32 (N, 3, H, W) in this dataset's normalisation, zero-padded."""
@@ -205,14 +217,25 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
         return out
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        """The contract sample: images, image_size, lidar2img, gt_boxes, gt_labels, gt_attributes, meta."""
-        rendered = self.render_sample(index)
+        """The contract sample: images, image_size, lidar2img, gt_boxes, gt_labels, gt_attributes, meta.
+
+        From the render cache when the index is in it (copies: a caller cannot change the cached sample)."""
+        index = self._check_index(index)
+        entry = self.cache.get(index)
+        if entry is None:
+            rendered = self.render_sample(index)
+            entry = CachedRender(
+                rendered["images_uint8"],
+                {k: rendered[k] for k in ("gt_boxes", "gt_labels", "gt_attributes", "meta")},
+            )
+            self.cache.put(index, entry)
+        gt = entry.annotations
         return {
-            "images": self.normalize(rendered["images_uint8"], rendered["image_size"]),
-            "image_size": rendered["image_size"],
-            "lidar2img": rendered["lidar2img"],
-            "gt_boxes": rendered["gt_boxes"],
-            "gt_labels": rendered["gt_labels"],
-            "gt_attributes": rendered["gt_attributes"],
-            "meta": rendered["meta"],
+            "images": self.normalize(entry.raw, self.rig.padded_size),
+            "image_size": self.rig.padded_size,
+            "lidar2img": self.lidar2img.clone(),
+            "gt_boxes": gt["gt_boxes"].clone(),
+            "gt_labels": gt["gt_labels"].clone(),
+            "gt_attributes": gt["gt_attributes"].clone(),
+            "meta": copy.deepcopy(gt["meta"]),
         }

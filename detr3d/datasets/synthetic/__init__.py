@@ -16,9 +16,10 @@ yaw is the heading's azimuth, as in the mmdet3d infos.
 Appearance a small CNN can learn: a class colour and class texture (window bands, stripes, checker, dots,
 cone bands ...), a light front face and a dark red back face (heading is visible), a darker top, Lambert
 shading from a per-scene sun, fog, clutter that is not an object (poles, blobs, distant buildings), mild
-ground texture, per-camera exposure jitter and pixel noise. Nothing is cached or read from disk except the
-rig JSON: the scene of a sample is regenerated from (seed, split, scene index) and the sample's noise from
-(seed, split, index), so a given index is bit-identical on every call and in every worker.
+ground texture, per-camera exposure jitter and pixel noise. Nothing is read from disk except the rig JSON:
+the scene of a sample is regenerated from (seed, split, scene index) and the sample's noise from (seed,
+split, index), so a given index is bit-identical on every call and in every worker (which is what lets
+`cache` keep renders in memory, up to a bound, without changing a sample).
 
 Cost (measured, one core of the 2-core dev machine, default scale 0.14): about 30 ms per sample (scene
 5 ms, ray casting 5 ms, shading 15 ms, noise and normalisation 5 ms); ``annotations`` alone about 5 ms.
@@ -28,7 +29,7 @@ construction_vehicle 3%, bicycle 2%; 16% of the centres beyond 45 m; about 10% o
 visible pixel (``num_pts`` 0) and about 25% are seen by two cameras.
 
 Layout: `scene` generates the procedural scene (global frame) and its boxes at a keyframe, `render` casts
-and shades the camera pixels, `dataset` holds `SyntheticNuScenes`. The nuScenes-schema export of these
+and shades the camera pixels, `cache` keeps rendered samples, `dataset` holds `SyntheticNuScenes`. The nuScenes-schema export of these
 scenes is `detr3d.datasets.export.export_nuscenes`.
 """
 

@@ -55,7 +55,7 @@ class SyntheticNuScenes(torch.utils.data.Dataset):
     ``split`` "train" or "val" (disjoint random streams); ``num_samples`` defaults to 700 / 150;
     ``image_scale`` resizes 1600x900 (0.14 -> 224x126, padded to 224x128); samples ``i`` with the same
     ``i // samples_per_scene`` form one scene, frames 0.5 s apart; ``cache_mb`` MiB of renders are kept
-    in memory (`RenderCache`: uint8 pictures + annotations, 0.26 MB per sample at scale 0.1), so later
+    in memory (`RenderCache`: uint8 pictures + annotations, 0.25 MiB per sample at scale 0.1), so later
     visits of a kept index skip the rendering and give the same sample bit for bit; 0 keeps none.
     """
 

@@ -277,7 +277,10 @@ class DataConfig:
     the synthetic splits (None: all); ``cbgs`` class-balanced grouping and sampling of the training
     split (mmdet3d's ``CBGSDataset``: every class as frequent as the most frequent one, by duplicating
     samples); ``skip_bad_samples`` drops nuScenes samples with missing images and replaces
-    undecodable ones (counted, with a warning) instead of stopping with an error.
+    undecodable ones (counted, with a warning) instead of stopping with an error; ``render_cache_mb``
+    the MiB of rendered samples the synthetic dataset keeps in memory per split and process (0: none;
+    `detr3d.datasets.synthetic.cache`; nuScenes samples are read from files, so it does not apply to them and
+    the demo config's value carries over harmlessly to ``--data nuscenes``).
     """
 
     dataset: str = "synthetic"
@@ -290,9 +293,16 @@ class DataConfig:
     val_samples: int | None = None
     cbgs: bool = False
     skip_bad_samples: bool = False
+    render_cache_mb: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.dataset in DATASETS, "dataset", f"one of {DATASETS}", self.dataset)
+        _check(
+            _is_number(self.render_cache_mb) and self.render_cache_mb >= 0,
+            "render_cache_mb",
+            "a non-negative number of MiB",
+            self.render_cache_mb,
+        )
         if self.image_scale is not None:
             scaled_image_size(self.image_scale)  # the rig's bounds: a positive size, at most 1600x900
         for name in ("num_samples", "val_samples"):

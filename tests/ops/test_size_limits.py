@@ -11,6 +11,9 @@ deformable_aggregation:
   These run in subprocesses (peak RSS of a fresh process; an address-space limit, so that a build that
   allocates per declared row fails fast instead of swamping the machine).
 
+multi_scale_deformable_attention shares the plan (csrc/flat_map_scatter.h): the same two properties on levels that
+overlap value's keys many times over, against the CUDA kernel written from mmcv's source.
+
 feature_sampling: sizes that only a dimension of size 0 lets a tensor declare (2^40 cameras with B = 0, or
 2^40 x 2^20 planes with N = Q = 0) allocate nothing and loop over nothing.
 
@@ -26,8 +29,9 @@ import sys
 import textwrap
 from pathlib import Path
 
+import msda_reference  # tests/ is on sys.path
 import pytest
-import sparse4d_reference as s4d  # tests/ is on sys.path
+import sparse4d_reference as s4d
 import torch
 
 import detr3d_ops
@@ -272,6 +276,84 @@ def test_sparse_taps_on_long_maps_match_the_cuda_kernel(dtype):
     for other in runs[1:]:
         for a, b in zip(runs[0], other, strict=True):
             assert torch.equal(a, b)
+
+
+def _sparse_overlapping_levels(dtype):
+    """Few samples on long levels that overlap each other and leave keys no level covers, with gaps between
+    touched rows far longer than a zero-only task."""
+    gen = torch.Generator().manual_seed(7)
+    keys, heads, head_dim = 150_000, 2, 3
+    shapes = torch.tensor([[60_000, 1], [50, 1000], [1000, 100], [7, 3]])
+    starts = torch.tensor([10, 90_000, 40, 149_000])  # level 2 overlaps level 0
+    value = torch.randn(2, keys, heads, head_dim, generator=gen, dtype=torch.float64).to(dtype)
+    loc = torch.rand(2, 5, heads, 4, 2, 2, generator=gen, dtype=torch.float64).to(dtype)
+    w = torch.randn(2, 5, heads, 4, 2, generator=gen, dtype=torch.float64).to(dtype)
+    return value, shapes, starts, loc, w
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_msda_sparse_samples_on_overlapping_levels_match_the_cuda_kernel(dtype):
+    """MSDA's value gradient from the plan of touched rows plus zero-only tasks: every gradient equals the
+    CUDA kernel's (autograd of its reference), untouched keys are zero, the bits agree at 1, 2 and 3 threads."""
+    value, shapes, starts, loc, w = _sparse_overlapping_levels(dtype)
+    grad_out = torch.randn(2, 5, 6, generator=torch.Generator().manual_seed(8), dtype=torch.float64).to(dtype)
+    v, lo, wt = (t.clone().requires_grad_() for t in (value, loc, w))
+    ref = msda_reference.cuda_kernel_msda(v, shapes, starts, lo, wt)
+    expected = [ref.detach(), *torch.autograd.grad(ref, (v, lo, wt), grad_out)]
+    old = torch.get_num_threads()
+    runs = []
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            v, lo, wt = (t.clone().requires_grad_() for t in (value, loc, w))
+            out = detr3d_ops.multi_scale_deformable_attention(v, shapes, starts, lo, wt)
+            runs.append([out.detach(), *torch.autograd.grad(out, (v, lo, wt), grad_out)])
+    finally:
+        torch.set_num_threads(old)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for got, want in zip(runs[0], expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=tol, atol=tol * max(want.abs().max().item(), 1.0))
+    assert (runs[0][1] == 0).float().mean() > 0.99 and (runs[0][1] != 0).any()
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other, strict=True):
+            assert torch.equal(a, b)
+
+
+@pytest.mark.slow
+def test_msda_backward_memory_grows_with_samples_not_declared_rows():
+    """4 MB of value (1e6 keys, 1 head, 1 channel) under 16 levels of (1e6, 1) that all overlap it, 10 queries of
+    4 points: the value gradient (4 MB) and a plan for the rows the samples touch fit in well under 32 MB of
+    peak RSS growth; a plan per declared image row (16e6 rows, 16 bytes each) needs about 256 MB."""
+    if _under_asan():
+        pytest.skip("peak RSS under AddressSanitizer's allocator is not the op's")
+    proc = _run_isolated(
+        """
+        import resource, torch
+        from detr3d_ops import multi_scale_deformable_attention
+
+        def problem(K, Q):
+            gen = torch.Generator().manual_seed(0)
+            value = torch.randn(1, K, 1, 1, generator=gen).requires_grad_()
+            shapes = torch.tensor([[K, 1]] * 16)
+            loc = torch.rand(1, Q, 1, 16, 4, 2, generator=gen)
+            w = torch.randn(1, Q, 1, 16, 4, generator=gen)
+            return value, shapes, torch.zeros(16, dtype=torch.int64), loc, w
+
+        small = problem(100, 2)  # first calls (lazy imports, autograd machinery) outside the measurement
+        torch.autograd.grad(multi_scale_deformable_attention(*small).sum(), small[0])
+        args = problem(10**6, 10)
+        out = multi_scale_deformable_attention(*args)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        (grad,) = torch.autograd.grad(out.sum(), args[0])
+        growth = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+        print("growth_kb", growth, "written", int((grad != 0).sum()))
+        """,
+        timeout=300,
+    )
+    out = _assert_ok(proc).split()
+    growth_kb, written = int(out[1]), int(out[3])
+    assert 0 < written <= 10 * 16 * 4 * 2
+    assert growth_kb < 32 * 1024, f"peak RSS grew by {growth_kb / 1024:.0f} MB during the backward"
 
 
 @pytest.mark.slow

@@ -39,7 +39,7 @@ MsdaProblem make_problem(const at::Tensor& value, const at::Tensor& spatial_shap
   const std::vector<int64_t> starts = integer_values(level_start_index, "level_start_index");
   for (int64_t l = 0; l < p.L; ++l) {
     const int64_t H = shapes[2 * l], W = shapes[2 * l + 1], start = starts[l];
-    TORCH_CHECK_VALUE(H >= 1 && W >= 1, "spatial_shapes[", l, "]: expected (H, W) >= 1 (no empty level), got (",
+    TORCH_CHECK_VALUE(H >= 1 && W >= 1, "spatial_shapes[", l, "]: expected (H, W) >= 1, got (",
                       H, ", ", W, ")");
     TORCH_CHECK_VALUE(map_fits(H, W, start, p.K), "level_start_index[", l, "] = ", start, " with spatial_shapes[",
                       l, "] = (", H, ", ", W, "): the level's H * W keys from key ", start,

@@ -13,8 +13,9 @@ from typing import NamedTuple
 
 import torch
 
+from detr3d_ops._flat_maps import FlatMap, checked_map, require_tensor
+
 _FLOATING = (torch.float32, torch.float64)
-_LOW_PRECISION = (torch.float16, torch.bfloat16)
 _INTEGER = (torch.int32, torch.int64)
 
 
@@ -31,28 +32,6 @@ class AggregationSizes(NamedTuple):
     G: int
 
 
-class MapLayout(NamedTuple):
-    """Camera n's map of level l: rows [start, start + H * W) of mc_ms_feat's dim 1, row-major (y, x)."""
-
-    H: int
-    W: int
-    start: int
-
-
-def _tensor(name: str, value: object) -> torch.Tensor:
-    if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
-    return value
-
-
-def as_float32_if_low_precision(t: object) -> object:
-    """float16 / bfloat16 tensors computed in float32, as Sparse4D's `.float()` does (differentiable, so their
-    gradients come back in their own dtype); anything else unchanged (the checks then name it)."""
-    if isinstance(t, torch.Tensor) and t.dtype in _LOW_PRECISION:
-        return t.float()
-    return t
-
-
 def check_aggregation_args(
     mc_ms_feat: torch.Tensor,
     spatial_shape: torch.Tensor,
@@ -61,7 +40,7 @@ def check_aggregation_args(
     weights: torch.Tensor,
 ) -> AggregationSizes:
     """Check shapes, dtypes and devices (not the values of the integer tensors); returns the sizes."""
-    feat = _tensor("mc_ms_feat", mc_ms_feat)
+    feat = require_tensor("mc_ms_feat", mc_ms_feat)
     if feat.dim() != 3:
         raise ValueError(
             f"mc_ms_feat: expected a 3-D tensor (bs, sum over cameras and levels of H*W, C), got shape "
@@ -71,13 +50,13 @@ def check_aggregation_args(
         raise TypeError(f"mc_ms_feat: expected float32 or float64, got {feat.dtype}")
     dtype, device = feat.dtype, feat.device
     B, F, C = feat.shape
-    shapes = _tensor("spatial_shape", spatial_shape)
+    shapes = require_tensor("spatial_shape", spatial_shape)
     if shapes.dim() != 3 or shapes.shape[2] != 2:
         raise ValueError(
             f"spatial_shape: expected shape (num_cams, num_levels, 2), got {tuple(shapes.shape)}"
         )
     N, L = shapes.shape[:2]
-    starts = _tensor("scale_start_index", scale_start_index)
+    starts = require_tensor("scale_start_index", scale_start_index)
     if tuple(starts.shape) != (N, L):
         raise ValueError(
             f"scale_start_index: expected shape (num_cams, num_levels) = {(N, L)} like spatial_shape, "
@@ -88,14 +67,14 @@ def check_aggregation_args(
             raise TypeError(f"{name}: expected an integer tensor (int32 or int64), got {t.dtype}")
         if t.device != device:
             raise ValueError(f"{name}: expected device {device} like mc_ms_feat, got {t.device}")
-    loc = _tensor("sampling_location", sampling_location)
+    loc = require_tensor("sampling_location", sampling_location)
     if loc.dim() != 5 or loc.shape[0] != B or loc.shape[3] != N or loc.shape[4] != 2:
         raise ValueError(
             f"sampling_location: expected shape (bs={B}, num_anchor, num_pts, num_cams={N}, 2), "
             f"got {tuple(loc.shape)}"
         )
     A, P = loc.shape[1:3]
-    w = _tensor("weights", weights)
+    w = require_tensor("weights", weights)
     if w.dim() != 6 or tuple(w.shape[:5]) != (B, A, P, N, L) or w.shape[5] < 1:
         raise ValueError(
             "weights: expected shape (bs, num_anchor, num_pts, num_cams, num_levels, num_groups) = "
@@ -112,20 +91,23 @@ def check_aggregation_args(
     return AggregationSizes(B, F, C, A, P, N, L, G)
 
 
-def map_layout(spatial_shape: torch.Tensor, scale_start_index: torch.Tensor, F: int) -> list[list[MapLayout]]:
+def map_layout(spatial_shape: torch.Tensor, scale_start_index: torch.Tensor, F: int) -> list[list[FlatMap]]:
     """The maps per (camera, level), read from the integer tensors and checked to lie inside dim 1 (size F)."""
-    shapes, starts = spatial_shape.tolist(), scale_start_index.tolist()
-    layout = []
-    for n, (cam_shapes, cam_starts) in enumerate(zip(shapes, starts, strict=True)):
-        row = []
-        for level, ((H, W), start) in enumerate(zip(cam_shapes, cam_starts, strict=True)):
-            if H < 1 or W < 1:
-                raise ValueError(f"spatial_shape[{n}, {level}]: expected (H, W) >= 1, got ({H}, {W})")
-            if start < 0 or start + H * W > F:
-                raise ValueError(
-                    f"scale_start_index[{n}, {level}] = {start} with spatial_shape[{n}, {level}] = ({H}, {W}): the "
-                    f"map's H * W rows from row {start} must lie inside mc_ms_feat's dim 1 (size {F})"
-                )
-            row.append(MapLayout(H, W, start))
-        layout.append(row)
-    return layout
+    return [
+        [
+            checked_map(
+                H,
+                W,
+                start,
+                F,
+                (f"spatial_shape[{n}, {level}]", f"scale_start_index[{n}, {level}]"),
+                f"mc_ms_feat's dim 1 (size {F})",
+                "map",
+                "row",
+            )
+            for level, ((H, W), start) in enumerate(zip(cam_shapes, cam_starts, strict=True))
+        ]
+        for n, (cam_shapes, cam_starts) in enumerate(
+            zip(spatial_shape.tolist(), scale_start_index.tolist(), strict=True)
+        )
+    ]

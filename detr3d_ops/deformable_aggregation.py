@@ -20,8 +20,9 @@ from detr3d_ops import (
     _aggregation_registration,  # noqa: F401  (registers fake kernels and autograd)
     aggregation_torch,
 )
-from detr3d_ops._aggregation_args import as_float32_if_low_precision, check_aggregation_args, map_layout
+from detr3d_ops._aggregation_args import check_aggregation_args, map_layout
 from detr3d_ops._dispatch import call_op
+from detr3d_ops._flat_maps import as_float32_if_low_precision
 
 __all__ = [
     "DeformableAggregationFunction",

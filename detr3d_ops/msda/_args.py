@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import torch
 
+from detr3d_ops._flat_maps import FlatMap, checked_map, require_tensor
+
 _FLOATING = (torch.float32, torch.float64)
 _INTEGER = (torch.int32, torch.int64)
 
@@ -29,20 +31,6 @@ class MsdaSizes(NamedTuple):
     P: int
 
 
-class Level(NamedTuple):
-    """Level l: keys [start, start + H * W) of value's dim 1, row-major (y, x)."""
-
-    H: int
-    W: int
-    start: int
-
-
-def _tensor(name: str, value: object) -> torch.Tensor:
-    if not isinstance(value, torch.Tensor):
-        raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
-    return value
-
-
 def check_msda_args(
     value: torch.Tensor,
     spatial_shapes: torch.Tensor,
@@ -51,7 +39,7 @@ def check_msda_args(
     attention_weights: torch.Tensor,
 ) -> MsdaSizes:
     """Check shapes, dtypes and devices (not the values of the integer tensors); returns the sizes."""
-    v = _tensor("value", value)
+    v = require_tensor("value", value)
     if v.dim() != 4:
         raise ValueError(
             f"value: expected a 4-D tensor (bs, num_keys, num_heads, head_dim), got shape {tuple(v.shape)}"
@@ -62,11 +50,11 @@ def check_msda_args(
         )
     dtype, device = v.dtype, v.device
     B, K, M, D = v.shape
-    shapes = _tensor("spatial_shapes", spatial_shapes)
+    shapes = require_tensor("spatial_shapes", spatial_shapes)
     if shapes.dim() != 2 or shapes.shape[1] != 2 or shapes.shape[0] < 1:
         raise ValueError(f"spatial_shapes: expected shape (num_levels >= 1, 2), got {tuple(shapes.shape)}")
     L = shapes.shape[0]
-    starts = _tensor("level_start_index", level_start_index)
+    starts = require_tensor("level_start_index", level_start_index)
     if tuple(starts.shape) != (L,):
         raise ValueError(
             f"level_start_index: expected shape (num_levels,) = ({L},) like spatial_shapes, got {tuple(starts.shape)}"
@@ -76,14 +64,14 @@ def check_msda_args(
             raise TypeError(f"{name}: expected an integer tensor (int32 or int64), got {t.dtype}")
         if t.device != device:
             raise ValueError(f"{name}: expected device {device} like value, got {t.device}")
-    loc = _tensor("sampling_locations", sampling_locations)
+    loc = require_tensor("sampling_locations", sampling_locations)
     if loc.dim() != 6 or loc.shape[0] != B or loc.shape[2] != M or loc.shape[3] != L or loc.shape[5] != 2:
         raise ValueError(
             f"sampling_locations: expected shape (bs={B}, num_queries, num_heads={M}, num_levels={L}, num_points, 2), "
             f"got {tuple(loc.shape)}"
         )
     Q, P = loc.shape[1], loc.shape[4]
-    w = _tensor("attention_weights", attention_weights)
+    w = require_tensor("attention_weights", attention_weights)
     if tuple(w.shape) != (B, Q, M, L, P):
         raise ValueError(
             "attention_weights: expected shape (bs, num_queries, num_heads, num_levels, num_points) = "
@@ -97,20 +85,20 @@ def check_msda_args(
     return MsdaSizes(B, K, M, D, Q, L, P)
 
 
-def level_layout(spatial_shapes: torch.Tensor, level_start_index: torch.Tensor, K: int) -> list[Level]:
+def level_layout(spatial_shapes: torch.Tensor, level_start_index: torch.Tensor, K: int) -> list[FlatMap]:
     """The levels, read from the integer tensors and checked to lie inside value's dim 1 (num_keys K)."""
-    layout = []
-    for level, ((H, W), start) in enumerate(
-        zip(spatial_shapes.tolist(), level_start_index.tolist(), strict=True)
-    ):
-        if H < 1 or W < 1:
-            raise ValueError(
-                f"spatial_shapes[{level}]: expected (H, W) >= 1 (no empty level), got ({H}, {W})"
-            )
-        if start < 0 or start + H * W > K:
-            raise ValueError(
-                f"level_start_index[{level}] = {start} with spatial_shapes[{level}] = ({H}, {W}): the level's "
-                f"H * W keys from key {start} must lie inside value's dim 1 (num_keys = {K})"
-            )
-        layout.append(Level(H, W, start))
-    return layout
+    return [
+        checked_map(
+            H,
+            W,
+            start,
+            K,
+            (f"spatial_shapes[{level}]", f"level_start_index[{level}]"),
+            f"value's dim 1 (num_keys = {K})",
+            "level",
+            "key",
+        )
+        for level, ((H, W), start) in enumerate(
+            zip(spatial_shapes.tolist(), level_start_index.tolist(), strict=True)
+        )
+    ]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from detr3d_ops._aggregation_args import as_float32_if_low_precision
 from detr3d_ops._dispatch import call_op
+from detr3d_ops._flat_maps import as_float32_if_low_precision
 from detr3d_ops.msda import (
     _registration,  # noqa: F401  (registers fake kernels and autograd)
     reference,

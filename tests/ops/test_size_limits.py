@@ -250,23 +250,22 @@ def _sparse_long_maps(dtype):
     return feat, shapes, starts, loc, w
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_sparse_taps_on_long_maps_match_the_cuda_kernel(dtype):
-    """The plan of only touched rows plus zero-only tasks: every gradient equals the CUDA kernel's (autograd of
-    its reference), untouched rows are zero, and the bits are the same with 1, 2 and 3 threads."""
-    feat, shapes, starts, loc, w = _sparse_long_maps(dtype)
-    grad_out = torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64).to(dtype)
-    f, lo, wt = (t.clone().requires_grad_() for t in (feat, loc, w))
-    ref = s4d.cuda_kernel_aggregation(f, shapes, starts, lo, wt)
-    expected = [ref.detach(), *torch.autograd.grad(ref, (f, lo, wt), grad_out)]
+def _assert_sparse_plan_matches_reference(op, reference, inputs, grad_out, dtype):
+    """op(*inputs) against reference(*inputs) (the CUDA kernel written out): the output and every gradient
+    (inputs 0, 3, 4 are differentiable), untouched rows of the map gradient zero, and the bits the same with
+    1, 2 and 3 threads."""
+    maps, shapes, starts, loc, w = inputs
+    leaves = [t.clone().requires_grad_() for t in (maps, loc, w)]
+    ref = reference(leaves[0], shapes, starts, leaves[1], leaves[2])
+    expected = [ref.detach(), *torch.autograd.grad(ref, leaves, grad_out)]
     old = torch.get_num_threads()
     runs = []
     try:
         for threads in (1, 2, 3):
             torch.set_num_threads(threads)
-            f, lo, wt = (t.clone().requires_grad_() for t in (feat, loc, w))
-            out = deformable_aggregation(f, shapes, starts, lo, wt)
-            runs.append([out.detach(), *torch.autograd.grad(out, (f, lo, wt), grad_out)])
+            leaves = [t.clone().requires_grad_() for t in (maps, loc, w)]
+            out = op(leaves[0], shapes, starts, leaves[1], leaves[2])
+            runs.append([out.detach(), *torch.autograd.grad(out, leaves, grad_out)])
     finally:
         torch.set_num_threads(old)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
@@ -276,6 +275,15 @@ def test_sparse_taps_on_long_maps_match_the_cuda_kernel(dtype):
     for other in runs[1:]:
         for a, b in zip(runs[0], other, strict=True):
             assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sparse_taps_on_long_maps_match_the_cuda_kernel(dtype):
+    """The plan of only touched rows plus zero-only tasks (deformable aggregation's feature gradient)."""
+    grad_out = torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64).to(dtype)
+    _assert_sparse_plan_matches_reference(
+        deformable_aggregation, s4d.cuda_kernel_aggregation, _sparse_long_maps(dtype), grad_out, dtype
+    )
 
 
 def _sparse_overlapping_levels(dtype):
@@ -293,30 +301,15 @@ def _sparse_overlapping_levels(dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_msda_sparse_samples_on_overlapping_levels_match_the_cuda_kernel(dtype):
-    """MSDA's value gradient from the plan of touched rows plus zero-only tasks: every gradient equals the
-    CUDA kernel's (autograd of its reference), untouched keys are zero, the bits agree at 1, 2 and 3 threads."""
-    value, shapes, starts, loc, w = _sparse_overlapping_levels(dtype)
+    """The same plan for MSDA's value gradient."""
     grad_out = torch.randn(2, 5, 6, generator=torch.Generator().manual_seed(8), dtype=torch.float64).to(dtype)
-    v, lo, wt = (t.clone().requires_grad_() for t in (value, loc, w))
-    ref = msda_reference.cuda_kernel_msda(v, shapes, starts, lo, wt)
-    expected = [ref.detach(), *torch.autograd.grad(ref, (v, lo, wt), grad_out)]
-    old = torch.get_num_threads()
-    runs = []
-    try:
-        for threads in (1, 2, 3):
-            torch.set_num_threads(threads)
-            v, lo, wt = (t.clone().requires_grad_() for t in (value, loc, w))
-            out = detr3d_ops.multi_scale_deformable_attention(v, shapes, starts, lo, wt)
-            runs.append([out.detach(), *torch.autograd.grad(out, (v, lo, wt), grad_out)])
-    finally:
-        torch.set_num_threads(old)
-    tol = 1e-5 if dtype == torch.float32 else 1e-12
-    for got, want in zip(runs[0], expected, strict=True):
-        torch.testing.assert_close(got, want, rtol=tol, atol=tol * max(want.abs().max().item(), 1.0))
-    assert (runs[0][1] == 0).float().mean() > 0.99 and (runs[0][1] != 0).any()
-    for other in runs[1:]:
-        for a, b in zip(runs[0], other, strict=True):
-            assert torch.equal(a, b)
+    _assert_sparse_plan_matches_reference(
+        detr3d_ops.multi_scale_deformable_attention,
+        msda_reference.cuda_kernel_msda,
+        _sparse_overlapping_levels(dtype),
+        grad_out,
+        dtype,
+    )
 
 
 @pytest.mark.slow

@@ -58,7 +58,15 @@ setup(
     extras_require={
         "nuscenes": ["nuscenes-devkit>=1.1.10", "numpy<2"],
         "viz": ["matplotlib"],
-        "test": ["pytest", "hypothesis", "ruff==0.17.7", "nuscenes-devkit>=1.1.10", "numpy<2"],
+        "msda": ["transformers>=5.0"],
+        "test": [
+            "pytest",
+            "hypothesis",
+            "ruff==0.17.7",
+            "nuscenes-devkit>=1.1.10",
+            "numpy<2",
+            "transformers>=5.0",
+        ],
     },
     ext_modules=[
         CppExtension(

@@ -178,7 +178,6 @@ def _training_step(model, images, seed=1):
     return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("family", ["deformable_detr", "rt_detr", "rt_detr_v2"])
 def test_training_step_gradients_equal_unpatched(family, op_calls):
     model, images = build(family, seed=2)
@@ -255,7 +254,6 @@ def test_function_patch_shared_by_two_models_reverts_in_any_order(op_calls):
     assert module.multi_scale_deformable_attention_v2 is original
 
 
-@pytest.mark.slow
 def test_d_fine_attribute_patch(op_calls):
     config = _rt_detr_config(
         transformers.DFineConfig, decoder_n_points=[3, 2, 1], num_feature_levels=3, decoder_offset_scale=0.5
@@ -421,3 +419,24 @@ def test_bad_arguments_name_themselves():
         hf.multi_scale_deformable_attention(value, torch.tensor(shapes, dtype=F64), loc, w)
     with pytest.raises(ValueError, match="value_spatial_shapes"):
         hf.multi_scale_deformable_attention(value, [(5, 7, 1)], loc, w)
+
+
+def test_model_loaded_with_from_pretrained(tmp_path, op_calls):
+    """The way users get a model: from_pretrained (here from a local save), which kernelizes it by default."""
+    built, images = build("deformable_detr")
+    built.save_pretrained(tmp_path)
+    model = type(built).from_pretrained(tmp_path).eval()
+    with torch.no_grad():
+        expected = outputs(model, images)
+        with use_in_transformers(model):
+            model.train()  # a mode change re-kernelizes a model loaded with use_kernels
+            model.eval()
+            actual = outputs(model, images)
+    assert op_calls[0] == 3
+    _close(actual, expected, 1e-5)
+    kernels = pytest.importorskip("kernels")
+    with kernels.use_kernel_mapping(hf.kernels_mapping()):
+        routed = type(built).from_pretrained(tmp_path).eval()
+    with torch.no_grad():
+        _close(outputs(routed, images), expected, 1e-5)
+    assert op_calls[0] == 6

@@ -3,7 +3,8 @@
 ``train`` and ``demo`` run a `Config` (a shipped or given JSON file, ``--set`` overrides, and flags that are
 shorthands for config keys, `CONFIG_FLAGS`); ``demo`` is ``train --config demo`` followed by the evaluation
 on the val split. ``evaluate``, ``predict`` and ``visualize`` read a checkpoint; ``prepare-synthetic-nuscenes``,
-``nuscenes-eval`` and ``convert-checkpoint`` serve the nuScenes path. ``main(argv)`` returns the exit code
+``nuscenes-eval`` and ``convert-checkpoint`` serve the nuScenes path; ``export`` writes an ONNX graph
+(``predict --runtime`` runs it). ``main(argv)`` returns the exit code
 (0 success, 2 bad input, 3 training diverged), so it also runs in-process.
 """
 
@@ -36,6 +37,7 @@ from detr3d.config import (
 from detr3d.convert import BOX_CONVENTIONS, convert_checkpoint_file
 from detr3d.datasets.build import DEFAULT_SYNTHETIC_SCALE, build_dataset
 from detr3d.datasets.export import export_nuscenes
+from detr3d.datasets.rig import padded_size, scaled_image_size
 from detr3d.evaluation.devkit import SUBMISSION_META, run_official_eval, summary_to_result, write_submission
 from detr3d.evaluation.inference import evaluate_model, predict
 from detr3d.evaluation.metric import format_table
@@ -342,12 +344,48 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     check_output_path(args.output, "--output")
     model, ckpt = _checkpoint_model(args)
     dataset = _eval_dataset(args, ckpt)
+    if args.runtime != "torch":
+        if args.onnx is None:
+            raise UsageError(f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export)")
+        from detr3d.export.runtime import RuntimeModel
+
+        model = RuntimeModel(args.onnx, args.runtime, threads=torch.get_num_threads())
+    elif args.onnx is not None:
+        raise UsageError("--onnx: give --runtime onnxruntime or openvino too")
     results = predict(model, dataset, frame=args.frame, max_num=args.max_num, progress=True)
     if args.data == "nuscenes":
         write_submission(results, args.output, sample_tokens=dataset.sample_tokens)
     else:
         write_json(args.output, {"meta": dict(SUBMISSION_META), "results": results})
     print(f"{sum(len(v) for v in results.values())} boxes of {len(results)} samples written to {args.output}")
+    return 0
+
+
+def _checkpoint_image_size(ckpt: dict[str, Any]) -> tuple[int, int]:
+    """The padded (H, W) of the images a checkpoint was trained on (its dataset's image scale)."""
+    scale = (ckpt.get("dataset") or {}).get("image_scale", DEFAULT_SYNTHETIC_SCALE)
+    return padded_size(scaled_image_size(scale))
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from detr3d.export import to_onnx  # the export extra is imported only here
+
+    out = check_output_path(args.out, "--out")
+    if out.exists() and not args.force:
+        raise UsageError(f"--out {str(out)!r}: exists; give --force to replace it")
+    model, ckpt = model_from_checkpoint(args.checkpoint)
+    image_size = tuple(args.image_size) if args.image_size else _checkpoint_image_size(ckpt)
+    if any(v <= 0 or v % 32 for v in image_size):
+        raise UsageError(f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}")
+    _checked_positive(args, ("max_num",))
+    report = to_onnx(model, out, image_size, opset=args.opset, max_num=args.max_num)
+    norm = model.normalization
+    print(
+        f"wrote {report.summary()}\ninputs: images (1, {model.head.num_cams}, 3, {image_size[0]}, {image_size[1]}) "
+        f"float32 normalised (mean {norm.mean}, std {norm.std}, {'BGR' if norm.to_bgr else 'RGB'}), "
+        f"lidar2img (1, {model.head.num_cams}, 4, 4) float32; outputs: boxes, scores, labels, queries, "
+        "cls_logits, box_codes"
+    )
     return 0
 
 
@@ -473,6 +511,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--frame", default="global", choices=("global", "lidar"), help="global for nuScenes submissions"
     )
+    p.add_argument(
+        "--runtime",
+        default="torch",
+        choices=("torch", "onnxruntime", "openvino"),
+        help="what runs the model: torch (the checkpoint, default) or an exported --onnx graph",
+    )
+    p.add_argument("--onnx", help="the graph of detr3d export (with --runtime onnxruntime/openvino)")
+
+    p = sub.add_parser("export", help="a checkpoint as an ONNX graph of standard ops (docs/export.md)")
+    p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo, or a converted one")
+    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument(
+        "--image-size", type=int, nargs=2, metavar=("H", "W"), help="padded image size (default: the checkpoint's)"
+    )
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset (>= 19, for DeformConv; default 20)")
+    p.add_argument("--max-num", type=int, default=300, help="top-K boxes of the graph's decode (default 300)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    _add_threads(p)
 
     p = sub.add_parser("visualize", help="PNGs of one sample: BEV per decoder layer and the six cameras")
     _add_checkpoint_args(p)
@@ -539,6 +595,7 @@ _COMMANDS = {
     "prepare-synthetic-nuscenes": _cmd_prepare_synthetic_nuscenes,
     "nuscenes-eval": _cmd_nuscenes_eval,
     "convert-checkpoint": _cmd_convert_checkpoint,
+    "export": _cmd_export,
 }
 
 

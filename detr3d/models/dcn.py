@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ModulatedDeformConv2dPack", "modulated_deform_conv2d"]
+__all__ = ["ModulatedDeformConv2dPack", "modulated_deform_conv2d", "onnx_translations"]
 
 
 def _pair(value: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -72,6 +72,27 @@ def modulated_deform_conv2d(
     sh, sw = _pair(stride, "stride")
     ph, pw = _pair(padding, "padding")
     dh, dw = _pair(dilation, "dilation")
+    if torch.compiler.is_exporting():  # one node for the exporters (ONNX: DeformConv); eager never comes here
+        return torch.ops.detr3d.modulated_deform_conv2d(
+            input, offset, mask, weight, bias, [sh, sw], [ph, pw], [dh, dw], deform_groups
+        )
+    return _modulated_deform_conv2d(input, offset, mask, weight, bias, sh, sw, ph, pw, dh, dw, deform_groups)
+
+
+def _modulated_deform_conv2d(
+    input: Tensor,
+    offset: Tensor,
+    mask: Tensor,
+    weight: Tensor,
+    bias: Tensor | None,
+    sh: int,
+    sw: int,
+    ph: int,
+    pw: int,
+    dh: int,
+    dw: int,
+    deform_groups: int,
+) -> Tensor:
     if input.dim() != 4:
         raise ValueError(f"input: expected a 4-D (B, C, H, W) tensor, got shape {tuple(input.shape)}")
     if weight.dim() != 4:
@@ -145,6 +166,58 @@ def modulated_deform_conv2d(
     out = out.view(B, Ho, Wo, Cout).permute(0, 3, 1, 2)  # channels-last memory
     channels_last = input.is_contiguous(memory_format=torch.channels_last) and not input.is_contiguous()
     return out if channels_last else out.contiguous()
+
+
+@torch.library.custom_op("detr3d::modulated_deform_conv2d", mutates_args=())
+def _export_op(
+    input: Tensor,
+    offset: Tensor,
+    mask: Tensor,
+    weight: Tensor,
+    bias: Tensor | None,
+    stride: list[int],
+    padding: list[int],
+    dilation: list[int],
+    deform_groups: int,
+) -> Tensor:
+    """`modulated_deform_conv2d` as one op: what an exported program holds (torch.export, ONNX)."""
+    out = _modulated_deform_conv2d(input, offset, mask, weight, bias, *stride, *padding, *dilation, deform_groups)
+    return out.clone()
+
+
+@_export_op.register_fake
+def _export_op_fake(input, offset, mask, weight, bias, stride, padding, dilation, deform_groups):
+    (sh, sw), (ph, pw), (dh, dw) = stride, padding, dilation
+    B, _, H, W = input.shape
+    Cout, _, kh, kw = weight.shape
+    shape = (B, Cout, _output_size(H, kh, sh, ph, dh), _output_size(W, kw, sw, pw, dw))
+    channels_last = input.is_contiguous(memory_format=torch.channels_last) and not input.is_contiguous()
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    return input.new_empty(shape).contiguous(memory_format=fmt)
+
+
+def onnx_translations() -> dict[object, object]:
+    """{the export op: its ONNX translation} for ``torch.onnx.export(custom_translation_table=...)``: one
+    ``DeformConv`` (opset 19) with the mask. The offset layouts agree: mmcv's channel ``g 2K + 2k`` (row, dy)
+    and ``+ 1`` (column, dx) is ONNX's (offset_group, kH, kW, 2 = (h, w)) order, so the offsets pass as they
+    are (tests/export/test_dcn_onnx.py fails if they are swapped). Needs onnxscript (the ``export`` extra)."""
+    from onnxscript import opset19 as op
+
+    def deform_conv(input, offset, mask, weight, bias, stride, padding, dilation, deform_groups):
+        return op.DeformConv(
+            input,
+            weight,
+            offset,
+            bias,
+            mask,
+            dilations=list(dilation),
+            group=1,
+            offset_group=deform_groups,
+            pads=[padding[0], padding[1], padding[0], padding[1]],
+            strides=list(stride),
+        )
+
+    return {torch.ops.detr3d.modulated_deform_conv2d.default: deform_conv}
 
 
 class ModulatedDeformConv2dPack(nn.Module):

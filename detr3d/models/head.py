@@ -359,6 +359,8 @@ class Detr3DHead(nn.Module):
                 f"got {tuple(prior.shape)}"
             )
         labels = proposals["labels"]
+        if torch.compiler.is_exporting():  # values are not known while tracing (the dense head made them)
+            return
         if labels.is_floating_point() or int(labels.min()) < 0 or int(labels.max()) >= self.num_classes:
             raise ValueError(f"proposals['labels']: expected class indices in [0, {self.num_classes})")
 

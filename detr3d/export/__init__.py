@@ -1,0 +1,16 @@
+"""Deployment: a `Detr3D` as an ONNX graph of standard ops (`to_onnx`), run by ONNX Runtime or OpenVINO
+(`load_runtime`). The contract of the graph is in `detr3d.export.onnx`; docs/export.md has the commands."""
+
+from detr3d.export.onnx import INPUT_NAMES, OUTPUT_NAMES, ExportReport, GraphModule, graph_ops, to_onnx
+from detr3d.export.runtime import RUNTIMES, load_runtime
+
+__all__ = [
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "RUNTIMES",
+    "ExportReport",
+    "GraphModule",
+    "graph_ops",
+    "load_runtime",
+    "to_onnx",
+]

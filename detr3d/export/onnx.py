@@ -1,0 +1,202 @@
+"""A `Detr3D` as an ONNX graph of standard operators, with fixed input / output names (`to_onnx`).
+
+The graph is the trained model itself: ``torch.export`` traces it (the custom ops appear as single nodes,
+through their fake kernels), the ops' decompositions (`detr3d_ops.onnx.decompositions`) replace them by plain
+PyTorch operators, DCNv2 becomes ONNX ``DeformConv`` (`detr3d.models.dcn.onnx_translations`), and
+``torch.onnx.export`` (the dynamo exporter, which needs onnxscript) writes the rest with its standard
+translations. The decode of the last layer (top-K of the sigmoid scores over queries x classes, as
+`detr3d.boxes.decode_predictions` before its range filter) is part of the graph.
+
+Graph contract (`INPUT_NAMES`, `OUTPUT_NAMES`), B and N fixed at export:
+  images (B, N, 3, H, W) float32, normalised as the checkpoint records (``model.normalization``);
+  lidar2img (B, N, 4, 4) float32, into the pixels of the (H, W) image;
+  boxes (B, K, 9) the top-K boxes in the LiDAR frame (cx, cy, cz, w, l, h, yaw, vx, vy), scores (B, K)
+  descending, labels (B, K) int64, queries (B, K) int64 (the query of each box), and the last decoder layer's
+  cls_logits (B, Q, 10) and box_codes (B, Q, 10), Q = learned + proposal queries; K = min(max_num, Q x 10).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from detr3d.boxes import decode_code
+from detr3d.models import dcn
+from detr3d.models.detector import Detr3D
+from detr3d_ops.onnx import decompositions
+
+__all__ = ["INPUT_NAMES", "OUTPUT_NAMES", "ExportReport", "GraphModule", "to_onnx"]
+
+INPUT_NAMES = ("images", "lidar2img")
+OUTPUT_NAMES = ("boxes", "scores", "labels", "queries", "cls_logits", "box_codes")
+#: DeformConv (DCNv2) entered the default ONNX domain in opset 19; GridSample (bilinear) in 16.
+MIN_OPSET = 19
+DEFAULT_OPSET = 20
+
+
+class GraphModule(nn.Module):
+    """What the graph computes: ``(images, lidar2img)`` -> the `OUTPUT_NAMES` tensors, at a fixed image size."""
+
+    def __init__(self, model: Detr3D, image_size: tuple[int, int], max_num: int = 300) -> None:
+        super().__init__()
+        self.model = model
+        self.image_size = image_size
+        self.max_num = max_num
+
+    def forward(self, images: Tensor, lidar2img: Tensor) -> tuple[Tensor, ...]:
+        last = self.model(images, lidar2img, self.image_size)[-1]
+        cls_logits, box_code = last["cls_logits"], last["box_code"]
+        B, Q, C = cls_logits.shape
+        scores, flat = cls_logits.sigmoid().reshape(B, Q * C).topk(min(self.max_num, Q * C), dim=1)
+        queries = flat // C
+        codes = box_code.gather(1, queries[..., None].expand(-1, -1, box_code.shape[-1]))
+        return decode_code(codes), scores, flat % C, queries, cls_logits, box_code
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    """What `to_onnx` wrote: the file, its opset and the (domain, op type) counts of its graph."""
+
+    path: Path
+    opset: int
+    ops: dict[str, int]
+
+    def summary(self) -> str:
+        ops = ", ".join(f"{name} x{count}" for name, count in sorted(self.ops.items()))
+        return f"{self.path} (ONNX opset {self.opset}, {sum(self.ops.values())} nodes): {ops}"
+
+
+def _check_image_size(image_size: Sequence[int]) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in image_size)
+        ok = (h, w) == tuple(image_size) and h > 0 and w > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"image_size: expected (H, W), two positive ints, got {image_size!r}")
+    return h, w
+
+
+def inverse_4x4(matrices: Tensor) -> Tensor:
+    """Inverse of (..., 4, 4) matrices by the adjugate (2x2 sub-determinants of rows 0-1 and 2-3): standard
+    ONNX arithmetic for ``torch.linalg.inv`` (which ONNX has no op for; the proposals lift heatmap peaks with
+    it). Singular matrices give inf / NaN, as an LU inverse does not promise otherwise."""
+    a = [[matrices[..., i, j] for j in range(4)] for i in range(4)]
+    s = [a[0][0] * a[1][k] - a[1][0] * a[0][k] for k in (1, 2, 3)]
+    s += [a[0][1] * a[1][2] - a[1][1] * a[0][2], a[0][1] * a[1][3] - a[1][1] * a[0][3]]
+    s += [a[0][2] * a[1][3] - a[1][2] * a[0][3]]
+    c = [a[2][0] * a[3][1] - a[3][0] * a[2][1], a[2][0] * a[3][2] - a[3][0] * a[2][2]]
+    c += [a[2][0] * a[3][3] - a[3][0] * a[2][3], a[2][1] * a[3][2] - a[3][1] * a[2][2]]
+    c += [a[2][1] * a[3][3] - a[3][1] * a[2][3], a[2][2] * a[3][3] - a[3][2] * a[2][3]]
+    det = s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+    rows = [
+        [
+            a[1][1] * c[5] - a[1][2] * c[4] + a[1][3] * c[3],
+            -a[0][1] * c[5] + a[0][2] * c[4] - a[0][3] * c[3],
+            a[3][1] * s[5] - a[3][2] * s[4] + a[3][3] * s[3],
+            -a[2][1] * s[5] + a[2][2] * s[4] - a[2][3] * s[3],
+        ],
+        [
+            -a[1][0] * c[5] + a[1][2] * c[2] - a[1][3] * c[1],
+            a[0][0] * c[5] - a[0][2] * c[2] + a[0][3] * c[1],
+            -a[3][0] * s[5] + a[3][2] * s[2] - a[3][3] * s[1],
+            a[2][0] * s[5] - a[2][2] * s[2] + a[2][3] * s[1],
+        ],
+        [
+            a[1][0] * c[4] - a[1][1] * c[2] + a[1][3] * c[0],
+            -a[0][0] * c[4] + a[0][1] * c[2] - a[0][3] * c[0],
+            a[3][0] * s[4] - a[3][1] * s[2] + a[3][3] * s[0],
+            -a[2][0] * s[4] + a[2][1] * s[2] - a[2][3] * s[0],
+        ],
+        [
+            -a[1][0] * c[3] + a[1][1] * c[1] - a[1][2] * c[0],
+            a[0][0] * c[3] - a[0][1] * c[1] + a[0][2] * c[0],
+            -a[3][0] * s[3] + a[3][1] * s[1] - a[3][2] * s[0],
+            a[2][0] * s[3] - a[2][1] * s[1] + a[2][2] * s[0],
+        ],
+    ]
+    adjugate = torch.stack([torch.stack(row, -1) for row in rows], -2)
+    return adjugate / det[..., None, None]
+
+
+def _linalg_inv_ex(matrices: Tensor, check_errors: bool = False) -> tuple[Tensor, Tensor]:
+    if matrices.shape[-2:] != (4, 4):
+        raise ValueError(f"torch.linalg.inv in an exported graph: only 4x4 matrices, got {tuple(matrices.shape)}")
+    info = torch.zeros(matrices.shape[:-2], dtype=torch.int32, device=matrices.device)
+    return inverse_4x4(matrices), info
+
+
+def _exported_program(module: GraphModule, images: Tensor, lidar2img: Tensor) -> torch.export.ExportedProgram:
+    with torch.no_grad():
+        program = torch.export.export(module, (images, lidar2img), strict=False)
+    table = torch.export.default_decompositions()
+    table.update(decompositions())
+    table[torch.ops.aten.linalg_inv_ex.default] = _linalg_inv_ex
+    return program.run_decompositions(table)
+
+
+def graph_ops(path: str | os.PathLike) -> dict[str, int]:
+    """{op type (``domain::type`` outside the default domain): count} of an ONNX file's main graph."""
+    import onnx
+
+    counts: dict[str, int] = {}
+    for node in onnx.load(str(path), load_external_data=False).graph.node:
+        name = node.op_type if node.domain in ("", "ai.onnx") else f"{node.domain}::{node.op_type}"
+        counts[name] = counts.get(name, 0) + 1
+    return counts
+
+
+def to_onnx(
+    model: Detr3D,
+    path: str | os.PathLike,
+    image_size: Sequence[int],
+    opset: int = DEFAULT_OPSET,
+    batch_size: int = 1,
+    max_num: int = 300,
+) -> ExportReport:
+    """Write ``model`` (eval mode is set) as an ONNX graph of default-domain ops to ``path`` (atomically: a
+    temporary file renamed into place) for ``batch_size`` x its cameras x 3 x ``image_size`` (H, W) images.
+    Returns the `ExportReport`. Needs the ``export`` extra (onnx, onnxscript)."""
+    height, width = _check_image_size(image_size)
+    if not isinstance(opset, int) or opset < MIN_OPSET:
+        raise ValueError(f"opset: expected an int >= {MIN_OPSET} (DeformConv, GridSample), got {opset!r}")
+    if not isinstance(max_num, int) or max_num < 1:
+        raise ValueError(f"max_num: expected a positive int, got {max_num!r}")
+    try:
+        import onnx  # noqa: F401
+        import onnxscript  # noqa: F401
+    except ImportError as err:
+        raise ImportError(
+            f"ONNX export needs the export extra (pip install 'detr3d[export]'): {err}"
+        ) from err
+    model.eval()
+    num_cams = model.head.num_cams
+    images = torch.zeros(batch_size, num_cams, 3, height, width)
+    lidar2img = torch.eye(4).expand(batch_size, num_cams, 4, 4).contiguous()
+    program = _exported_program(GraphModule(model, (height, width), max_num), images, lidar2img)
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".onnx", dir=path.parent or ".")
+    os.close(fd)
+    try:
+        torch.onnx.export(
+            program,
+            (images, lidar2img),
+            tmp,
+            input_names=list(INPUT_NAMES),
+            output_names=list(OUTPUT_NAMES),
+            opset_version=opset,
+            dynamo=True,
+            external_data=False,
+            custom_translation_table=dcn.onnx_translations(),
+        )
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return ExportReport(path, opset, graph_ops(path))

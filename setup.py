@@ -58,6 +58,8 @@ setup(
     extras_require={
         "nuscenes": ["nuscenes-devkit>=1.1.10", "numpy<2"],
         "viz": ["matplotlib"],
+        # ONNX export (the dynamo exporter needs onnxscript) and the two CPU runtimes the graphs are tested in
+        "export": ["onnx", "onnxscript", "onnxruntime", "openvino", "numpy<2"],
         "test": ["pytest", "hypothesis", "ruff==0.17.7", "nuscenes-devkit>=1.1.10", "numpy<2"],
     },
     ext_modules=[

@@ -376,7 +376,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     model, ckpt = model_from_checkpoint(args.checkpoint)
     image_size = tuple(args.image_size) if args.image_size else _checkpoint_image_size(ckpt)
     if any(v <= 0 or v % 32 for v in image_size):
-        raise UsageError(f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}")
+        raise UsageError(
+            f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}"
+        )
     _checked_positive(args, ("max_num",))
     report = to_onnx(model, out, image_size, opset=args.opset, max_num=args.max_num)
     norm = model.normalization
@@ -523,7 +525,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo, or a converted one")
     p.add_argument("--out", required=True, help="the .onnx file to write")
     p.add_argument(
-        "--image-size", type=int, nargs=2, metavar=("H", "W"), help="padded image size (default: the checkpoint's)"
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        help="padded image size (default: the checkpoint's)",
     )
     p.add_argument("--opset", type=int, default=20, help="ONNX opset (>= 19, for DeformConv; default 20)")
     p.add_argument("--max-num", type=int, default=300, help="top-K boxes of the graph's decode (default 300)")

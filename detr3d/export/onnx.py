@@ -83,62 +83,17 @@ def _check_image_size(image_size: Sequence[int]) -> tuple[int, int]:
     return h, w
 
 
-def inverse_4x4(matrices: Tensor) -> Tensor:
-    """Inverse of (..., 4, 4) matrices by the adjugate (2x2 sub-determinants of rows 0-1 and 2-3): standard
-    ONNX arithmetic for ``torch.linalg.inv`` (which ONNX has no op for; the proposals lift heatmap peaks with
-    it). Singular matrices give inf / NaN, as an LU inverse does not promise otherwise."""
-    a = [[matrices[..., i, j] for j in range(4)] for i in range(4)]
-    s = [a[0][0] * a[1][k] - a[1][0] * a[0][k] for k in (1, 2, 3)]
-    s += [a[0][1] * a[1][2] - a[1][1] * a[0][2], a[0][1] * a[1][3] - a[1][1] * a[0][3]]
-    s += [a[0][2] * a[1][3] - a[1][2] * a[0][3]]
-    c = [a[2][0] * a[3][1] - a[3][0] * a[2][1], a[2][0] * a[3][2] - a[3][0] * a[2][2]]
-    c += [a[2][0] * a[3][3] - a[3][0] * a[2][3], a[2][1] * a[3][2] - a[3][1] * a[2][2]]
-    c += [a[2][1] * a[3][3] - a[3][1] * a[2][3], a[2][2] * a[3][3] - a[3][2] * a[2][3]]
-    det = s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
-    rows = [
-        [
-            a[1][1] * c[5] - a[1][2] * c[4] + a[1][3] * c[3],
-            -a[0][1] * c[5] + a[0][2] * c[4] - a[0][3] * c[3],
-            a[3][1] * s[5] - a[3][2] * s[4] + a[3][3] * s[3],
-            -a[2][1] * s[5] + a[2][2] * s[4] - a[2][3] * s[3],
-        ],
-        [
-            -a[1][0] * c[5] + a[1][2] * c[2] - a[1][3] * c[1],
-            a[0][0] * c[5] - a[0][2] * c[2] + a[0][3] * c[1],
-            -a[3][0] * s[5] + a[3][2] * s[2] - a[3][3] * s[1],
-            a[2][0] * s[5] - a[2][2] * s[2] + a[2][3] * s[1],
-        ],
-        [
-            a[1][0] * c[4] - a[1][1] * c[2] + a[1][3] * c[0],
-            -a[0][0] * c[4] + a[0][1] * c[2] - a[0][3] * c[0],
-            a[3][0] * s[4] - a[3][1] * s[2] + a[3][3] * s[0],
-            -a[2][0] * s[4] + a[2][1] * s[2] - a[2][3] * s[0],
-        ],
-        [
-            -a[1][0] * c[3] + a[1][1] * c[1] - a[1][2] * c[0],
-            a[0][0] * c[3] - a[0][1] * c[1] + a[0][2] * c[0],
-            -a[3][0] * s[3] + a[3][1] * s[1] - a[3][2] * s[0],
-            a[2][0] * s[3] - a[2][1] * s[1] + a[2][2] * s[0],
-        ],
-    ]
-    adjugate = torch.stack([torch.stack(row, -1) for row in rows], -2)
-    return adjugate / det[..., None, None]
-
-
-def _linalg_inv_ex(matrices: Tensor, check_errors: bool = False) -> tuple[Tensor, Tensor]:
-    if matrices.shape[-2:] != (4, 4):
-        raise ValueError(f"torch.linalg.inv in an exported graph: only 4x4 matrices, got {tuple(matrices.shape)}")
-    info = torch.zeros(matrices.shape[:-2], dtype=torch.int32, device=matrices.device)
-    return inverse_4x4(matrices), info
+def _decomposition_table() -> dict:
+    """torch.export's core-ATen decompositions and the custom ops' (`detr3d_ops.onnx`)."""
+    table = torch.export.default_decompositions()
+    table.update(decompositions())
+    return table
 
 
 def _exported_program(module: GraphModule, images: Tensor, lidar2img: Tensor) -> torch.export.ExportedProgram:
     with torch.no_grad():
         program = torch.export.export(module, (images, lidar2img), strict=False)
-    table = torch.export.default_decompositions()
-    table.update(decompositions())
-    table[torch.ops.aten.linalg_inv_ex.default] = _linalg_inv_ex
-    return program.run_decompositions(table)
+    return program.run_decompositions(_decomposition_table())
 
 
 def graph_ops(path: str | os.PathLike) -> dict[str, int]:

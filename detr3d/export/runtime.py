@@ -91,9 +91,7 @@ class RuntimeModel:
 
     def __call__(self, images: Tensor, lidar2img: Tensor, image_size=None) -> list[dict[str, Tensor]]:
         try:
-            out = self._run(
-                images.float().contiguous().numpy(), lidar2img.float().contiguous().numpy()
-            )
+            out = self._run(images.float().contiguous().numpy(), lidar2img.float().contiguous().numpy())
         except Exception as err:  # a shape the graph was not exported for, ...
             raise ValueError(
                 f"runtime {self.runtime}: {self.path!r} refused images {tuple(images.shape)} / lidar2img "

@@ -69,14 +69,21 @@ def modulated_deform_conv2d(
         (B, Cout, Ho, Wo), Ho = (H + 2 ph - dh (kh - 1) - 1) // sh + 1 (likewise Wo); channels-last memory if
         ``input`` is channels-last, else contiguous.
     """
-    sh, sw = _pair(stride, "stride")
-    ph, pw = _pair(padding, "padding")
-    dh, dw = _pair(dilation, "dilation")
     if torch.compiler.is_exporting():  # one node for the exporters (ONNX: DeformConv); eager never comes here
         return torch.ops.detr3d.modulated_deform_conv2d(
-            input, offset, mask, weight, bias, [sh, sw], [ph, pw], [dh, dw], deform_groups
+            input,
+            offset,
+            mask,
+            weight,
+            bias,
+            list(_pair(stride, "stride")),
+            list(_pair(padding, "padding")),
+            list(_pair(dilation, "dilation")),
+            deform_groups,
         )
-    return _modulated_deform_conv2d(input, offset, mask, weight, bias, sh, sw, ph, pw, dh, dw, deform_groups)
+    return _modulated_deform_conv2d(
+        input, offset, mask, weight, bias, stride, padding, dilation, deform_groups
+    )
 
 
 def _modulated_deform_conv2d(
@@ -85,14 +92,14 @@ def _modulated_deform_conv2d(
     mask: Tensor,
     weight: Tensor,
     bias: Tensor | None,
-    sh: int,
-    sw: int,
-    ph: int,
-    pw: int,
-    dh: int,
-    dw: int,
+    stride: int | tuple[int, int],
+    padding: int | tuple[int, int],
+    dilation: int | tuple[int, int],
     deform_groups: int,
 ) -> Tensor:
+    sh, sw = _pair(stride, "stride")
+    ph, pw = _pair(padding, "padding")
+    dh, dw = _pair(dilation, "dilation")
     if input.dim() != 4:
         raise ValueError(f"input: expected a 4-D (B, C, H, W) tensor, got shape {tuple(input.shape)}")
     if weight.dim() != 4:
@@ -181,7 +188,9 @@ def _export_op(
     deform_groups: int,
 ) -> Tensor:
     """`modulated_deform_conv2d` as one op: what an exported program holds (torch.export, ONNX)."""
-    out = _modulated_deform_conv2d(input, offset, mask, weight, bias, *stride, *padding, *dilation, deform_groups)
+    out = _modulated_deform_conv2d(
+        input, offset, mask, weight, bias, tuple(stride), tuple(padding), tuple(dilation), deform_groups
+    )
     return out.clone()
 
 

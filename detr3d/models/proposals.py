@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["dense_proposals", "heatmap_peaks", "lift_peaks"]
+__all__ = ["dense_proposals", "heatmap_peaks", "inverse_4x4", "lift_peaks"]
 
 
 def heatmap_peaks(dense_logits: Tensor, num_classes: int, num_proposals: int) -> dict[str, Tensor]:
@@ -87,7 +87,9 @@ def lift_peaks(
     u = (peaks["cols"].double() + 0.5) * (W / Wf)
     v = (peaks["rows"].double() + 0.5) * (H / Hf)
     image_points = torch.stack((u * depth, v * depth, depth, torch.ones_like(depth)), dim=-1)  # (B, P, 4)
-    img2lidar = torch.linalg.inv(lidar2img.detach().double())  # (B, N, 4, 4)
+    matrices = lidar2img.detach().double()
+    # (B, N, 4, 4); exported graphs (ONNX has no inverse op) use the adjugate, eager LAPACK's LU
+    img2lidar = inverse_4x4(matrices) if torch.compiler.is_exporting() else torch.linalg.inv(matrices)
     batch = torch.arange(B, device=lidar2img.device)[:, None]
     lidar = torch.einsum("bkij,bkj->bki", img2lidar[batch, peaks["cams"]], image_points)
     xyz = lidar[..., :3] / lidar[..., 3:4]
@@ -122,3 +124,44 @@ def dense_proposals(
     own = peaks["class_logits"].gather(2, labels[..., None])
     prior = torch.zeros_like(peaks["class_logits"]).scatter_(2, labels[..., None], own)
     return {"reference_points": points, "labels": labels, "scores": peaks["scores"], "class_prior": prior}
+
+
+def inverse_4x4(matrices: Tensor) -> Tensor:
+    """Inverse of (..., 4, 4) matrices by the adjugate (2x2 sub-determinants of rows 0-1 and 2-3): standard
+    ONNX arithmetic for ``torch.linalg.inv`` while exporting (ONNX has no inverse op). Singular matrices give inf / NaN, as an LU inverse does not promise otherwise."""
+    a = [[matrices[..., i, j] for j in range(4)] for i in range(4)]
+    s = [a[0][0] * a[1][k] - a[1][0] * a[0][k] for k in (1, 2, 3)]
+    s += [a[0][1] * a[1][2] - a[1][1] * a[0][2], a[0][1] * a[1][3] - a[1][1] * a[0][3]]
+    s += [a[0][2] * a[1][3] - a[1][2] * a[0][3]]
+    c = [a[2][0] * a[3][1] - a[3][0] * a[2][1], a[2][0] * a[3][2] - a[3][0] * a[2][2]]
+    c += [a[2][0] * a[3][3] - a[3][0] * a[2][3], a[2][1] * a[3][2] - a[3][1] * a[2][2]]
+    c += [a[2][1] * a[3][3] - a[3][1] * a[2][3], a[2][2] * a[3][3] - a[3][2] * a[2][3]]
+    det = s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+    rows = [
+        [
+            a[1][1] * c[5] - a[1][2] * c[4] + a[1][3] * c[3],
+            -a[0][1] * c[5] + a[0][2] * c[4] - a[0][3] * c[3],
+            a[3][1] * s[5] - a[3][2] * s[4] + a[3][3] * s[3],
+            -a[2][1] * s[5] + a[2][2] * s[4] - a[2][3] * s[3],
+        ],
+        [
+            -a[1][0] * c[5] + a[1][2] * c[2] - a[1][3] * c[1],
+            a[0][0] * c[5] - a[0][2] * c[2] + a[0][3] * c[1],
+            -a[3][0] * s[5] + a[3][2] * s[2] - a[3][3] * s[1],
+            a[2][0] * s[5] - a[2][2] * s[2] + a[2][3] * s[1],
+        ],
+        [
+            a[1][0] * c[4] - a[1][1] * c[2] + a[1][3] * c[0],
+            -a[0][0] * c[4] + a[0][1] * c[2] - a[0][3] * c[0],
+            a[3][0] * s[4] - a[3][1] * s[2] + a[3][3] * s[0],
+            -a[2][0] * s[4] + a[2][1] * s[2] - a[2][3] * s[0],
+        ],
+        [
+            -a[1][0] * c[3] + a[1][1] * c[1] - a[1][2] * c[0],
+            a[0][0] * c[3] - a[0][1] * c[1] + a[0][2] * c[0],
+            -a[3][0] * s[3] + a[3][1] * s[1] - a[3][2] * s[0],
+            a[2][0] * s[3] - a[2][1] * s[1] + a[2][2] * s[0],
+        ],
+    ]
+    adjugate = torch.stack([torch.stack(row, -1) for row in rows], -2)
+    return adjugate / det[..., None, None]

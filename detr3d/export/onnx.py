@@ -17,6 +17,7 @@ Graph contract (`INPUT_NAMES`, `OUTPUT_NAMES`), B and N fixed at export:
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Sequence
@@ -56,7 +57,21 @@ class GraphModule(nn.Module):
         scores, flat = cls_logits.sigmoid().reshape(B, Q * C).topk(min(self.max_num, Q * C), dim=1)
         queries = flat // C
         codes = box_code.gather(1, queries[..., None].expand(-1, -1, box_code.shape[-1]))
-        return decode_code(codes), scores, flat % C, queries, cls_logits, box_code
+        boxes = decode_code(codes)
+        yaw = _atan2(codes[..., 6], codes[..., 7])
+        boxes = torch.cat((boxes[..., :6], yaw[..., None], boxes[..., 7:]), -1)
+        return boxes, scores, flat % C, queries, cls_logits, box_code
+
+
+def _atan2(y: Tensor, x: Tensor) -> Tensor:
+    """atan2 as Atan and a quadrant correction. The exporter's own translation of atan2 ends in
+    ``Where(IsNaN(r), 0, r)``, which OpenVINO 2026.5 (CPU) answers with 0 for finite r in the third quadrant
+    (measured: yaw 0.0 for atan2(-0.128, -0.089) = -2.176); this form gives the same answers in both runtimes.
+    Equal to torch.atan2 except at y = x = 0 (NaN here, 0 there)."""
+    atan = torch.atan(y / x)
+    pi = torch.full_like(atan, math.pi)
+    correction = torch.where(x < 0, torch.where(y >= 0, pi, -pi), torch.zeros_like(atan))
+    return atan + correction
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,9 @@ def _random_model(config: ModelConfig, seed: int = 0):
     with torch.no_grad():
         for branch in model.head.cls_branches:
             branch[-1].weight.normal_(0.0, 0.5)
+        if model.dense_head is not None:  # zero-initialised: every heatmap pixel would tie
+            model.dense_head.out.weight.normal_(0.0, 0.1)
+            model.dense_head.out.bias.normal_(0.0, 0.5)
         for module in model.modules():
             if hasattr(module, "conv_offset"):
                 module.conv_offset.weight.normal_(0.0, 0.02)

@@ -99,7 +99,9 @@ def test_graph_equals_eager(exported, runtime):
     order = np.argsort(-scores.ravel(), kind="stable")[:60]
     num_classes = scores.shape[1]
     assert pairs == {(int(i) // num_classes, int(i) % num_classes) for i in order}
-    np.testing.assert_allclose(got["scores"][0], eager["scores"].numpy(), rtol=1e-4, atol=1e-6)
+    # and the model's own decoder (detr3d.boxes.decode_predictions) agrees with the graph's
+    assert_close(f"{name} {runtime} predict scores", got["scores"][0], eager["scores"])
+    assert_close(f"{name} {runtime} predict boxes", got["boxes"][0], eager["boxes"])
 
 
 def test_export_and_predict_commands(tmp_path, capsys):

@@ -61,6 +61,7 @@ def _sampling_problem(seed: int = 0):
     return feats, points, lidar2img, weights, image
 
 
+@pytest.mark.slow  # ~4 s: an export
 @pytest.mark.parametrize("weighted", [False, True])
 @pytest.mark.parametrize("runtime", RUNTIMES)
 def test_feature_sampling_graph_equals_the_op(tmp_path, runtime, weighted):
@@ -108,6 +109,7 @@ def _dcn(seed: int = 2) -> ModulatedDeformConv2dPack:
     return layer
 
 
+@pytest.mark.slow  # ~4 s: an export
 @pytest.mark.parametrize("runtime", RUNTIMES)
 def test_dcn_is_one_deformconv_with_mmcv_offset_order(tmp_path, runtime):
     onnx = pytest.importorskip("onnx")

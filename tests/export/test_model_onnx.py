@@ -34,7 +34,8 @@ LAYOUTS = {
 
 
 def _random_model(config: ModelConfig, seed: int = 0):
-    """Random weights with well-separated scores (so that the top-K has no near-ties) and live DCN offsets."""
+    """Random weights with well-separated scores (so that the top-K has no near-ties) and live DCN offsets
+    (fractional, different per tap, masks away from 0.5)."""
     torch.manual_seed(seed)
     model = build_model(config).eval()
     with torch.no_grad():
@@ -45,7 +46,10 @@ def _random_model(config: ModelConfig, seed: int = 0):
             model.dense_head.out.bias.normal_(0.0, 0.5)
         for module in model.modules():
             if hasattr(module, "conv_offset"):
-                module.conv_offset.weight.normal_(0.0, 0.02)
+                # Offsets and masks from the bias only: with feature-dependent offsets (weight std 0.02) a
+                # random R101-DCN is chaotic in eager itself (a 1e-6 input change moves logits by 0.57 of 12,
+                # channels-last against NCHW by 1.3), so no runtime could match it to 1e-4.
+                module.conv_offset.weight.zero_()
                 module.conv_offset.bias.normal_(0.0, 0.5)
             if isinstance(module, torch.nn.BatchNorm2d) or type(module).__name__ == "FrozenBatchNorm2d":
                 module.running_mean.normal_(0.0, 0.1)

@@ -59,6 +59,8 @@ setup(
         "nuscenes": ["nuscenes-devkit>=1.1.10", "numpy<2"],
         "viz": ["matplotlib"],
         "msda": ["transformers>=5.0"],
+        # ONNX export (the dynamo exporter needs onnxscript) and the two CPU runtimes the graphs are tested in
+        "export": ["onnx", "onnxscript", "onnxruntime", "openvino", "numpy<2"],
         "test": [
             "pytest",
             "hypothesis",

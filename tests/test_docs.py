@@ -112,11 +112,11 @@ def marked_command(readme_text: str, marker: str) -> str:
     return block[1]
 
 
-def setup_test_extras(setup_py: Path) -> list[Requirement]:
-    """The ``test`` extra of ``setup.py``, read from its source (the file is not run)."""
+def setup_extras(setup_py: Path, name: str = "test") -> list[Requirement]:
+    """The extra ``name`` of ``setup.py``, read from its source (the file is not run)."""
     for node in ast.walk(ast.parse(setup_py.read_text(encoding="utf-8"))):
         if isinstance(node, ast.keyword) and node.arg == "extras_require":
-            return [Requirement(spec) for spec in ast.literal_eval(node.value)["test"]]
+            return [Requirement(spec) for spec in ast.literal_eval(node.value)[name]]
     raise AssertionError(f"{setup_py} has no extras_require")
 
 
@@ -258,8 +258,20 @@ def test_every_test_extra_is_pinned_by_the_constraints():
         path = ROOT / name
         if not path.exists():
             pytest.skip(f"{name}, named by README.md's test command, is not in this checkout yet")
-        problems = unpinned(setup_test_extras(ROOT / "setup.py"), path.read_text(encoding="utf-8"))
+        problems = unpinned(setup_extras(ROOT / "setup.py"), path.read_text(encoding="utf-8"))
         assert not problems, f"{name} does not pin setup.py's test extras:\n" + "\n".join(problems)
+
+
+def test_ci_installs_the_export_extra_pinned_by_the_same_constraints():
+    """.ci/run adds the ``export`` extra (its tests skip without it) from the same constraints file, which pins
+    each of its packages."""
+    script = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    words = _pip_install_args(script.replace("\n", " && "), ".[test,export]")
+    assert _constraint_files(words) == [CONSTRAINTS], words
+    problems = unpinned(
+        setup_extras(ROOT / "setup.py", "export"), (ROOT / CONSTRAINTS).read_text(encoding="utf-8")
+    )
+    assert not problems, f"{CONSTRAINTS} does not pin setup.py's export extra:\n" + "\n".join(problems)
 
 
 def test_the_pin_check_finds_missing_and_wrong_pins():

@@ -266,7 +266,10 @@ def test_ci_installs_the_export_extra_pinned_by_the_same_constraints():
     """.ci/run adds the ``export`` extra (its tests skip without it) from the same constraints file, which pins
     each of its packages."""
     script = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
-    words = _pip_install_args(script.replace("\n", " && "), ".[test,export]")
+    (line,) = [
+        line for line in script.splitlines() if line.startswith("pip install") and "[test,export]" in line
+    ]
+    words = _pip_install_args(line, ".[test,export]")
     assert _constraint_files(words) == [CONSTRAINTS], words
     problems = unpinned(
         setup_extras(ROOT / "setup.py", "export"), (ROOT / CONSTRAINTS).read_text(encoding="utf-8")

@@ -215,13 +215,14 @@ def test_train_with_config_writes_the_resolved_config(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "demo", *TINY_SET, "--set", "model.depth=34", "--set", "run.epochs=1"]
     args += ["--set", "run.fit_schedule_to_budget=false"]
-    args += ["--set", "data.num_samples=2", "--depth", "18", "--out", str(out), "--quiet", "--threads", "1"]
+    args += ["--set", "data.num_samples=3", "--depth", "18", "--out", str(out), "--quiet", "--threads", "1"]
     assert main(args) == 0
     assert "config.json" in capsys.readouterr().out
     conf = load_config(out / CONFIG_NAME)
     assert conf.model.depth == 18  # the explicit flag beats --set
     assert conf.model.num_queries == 20 and conf.data.image_scale == 0.04
-    assert conf.train.total_steps == 2  # one epoch of 2 samples at batch 1
+    assert conf.train.batch_size == 2
+    assert conf.train.total_steps == 2  # one epoch: ceil(3 samples / the demo's batch 2)
     assert conf.run.out == str(out)
     ckpt = torch.load(out / "last.pth", weights_only=True)
     assert ckpt["step"] == 2 and ckpt["model_config"] == asdict(conf.model)

@@ -21,51 +21,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
+from detr3d_ops.reference import project_points
+
 __all__ = ["decompositions", "deformable_aggregation_decomposition", "feature_sampling_decomposition"]
-
-
-def _project(
-    points: torch.Tensor,
-    lidar2img: torch.Tensor,
-    image_height: float,
-    image_width: float,
-    pc_range: Sequence[float] | None,
-    eps: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """points (B, Q, P, 3), lidar2img (B, N, 4, 4) -> grid (B, N, Q, P, 2) for grid_sample (invalid: -3, all
-    taps outside) and the validity mask (B, N, Q, P)."""
-    dtype = np.float32 if points.dtype == torch.float32 else np.float64
-    if pc_range is not None:  # x * span + lo per axis, span = hi - lo in the points' dtype (the kernel's)
-        lo = [dtype(v) for v in pc_range[:3]]
-        span = [float(dtype(dtype(pc_range[k + 3]) - lo[k])) for k in range(3)]
-        points = torch.stack([points[..., k] * span[k] + float(lo[k]) for k in range(3)], -1)
-    points_ok = torch.isfinite(points).all(-1)  # (B, Q, P)
-    matrix_ok = torch.isfinite(lidar2img[..., :3, :]).flatten(-2).all(-1)  # (B, N)
-    points = torch.where(points_ok[..., None], points, torch.zeros_like(points))
-    lidar2img = torch.where(matrix_ok[..., None, None], lidar2img, torch.zeros_like(lidar2img))
-    m = lidar2img[:, :, None, None, :3, :]  # (B, N, 1, 1, 3, 4)
-    p = points[:, None, :, :, None, :]  # (B, 1, Q, P, 1, 3)
-    h = m[..., 0] * p[..., 0] + m[..., 1] * p[..., 1] + m[..., 2] * p[..., 2] + m[..., 3]  # (B, N, Q, P, 3)
-    depth = torch.clamp_min(h[..., 2], eps)
-    gx = (h[..., 0] / depth / image_width - 0.5) * 2
-    gy = (h[..., 1] / depth / image_height - 0.5) * 2
-    valid = (
-        points_ok[:, None]
-        & matrix_ok[:, :, None, None]
-        & torch.isfinite(h).all(-1)
-        & (h[..., 2] > eps)
-        & (gx > -1.0)
-        & (gx < 1.0)
-        & (gy > -1.0)
-        & (gy < 1.0)
-    )
-    grid = torch.stack((gx, gy), -1)
-    grid = torch.where(valid[..., None], grid, torch.full_like(grid, -3.0))
-    return grid, valid
 
 
 def feature_sampling_decomposition(
@@ -81,7 +42,7 @@ def feature_sampling_decomposition(
     """``detr3d_ops::feature_sampling`` (its schema's arguments) in standard operators -> out (B, Q, C),
     mask (B, Q, N, P)."""
     points = reference_points.unsqueeze(2) if reference_points.dim() == 3 else reference_points
-    grid, valid = _project(points, lidar2img, image_height, image_width, pc_range, eps)
+    grid, valid = project_points(points, lidar2img, image_height, image_width, pc_range, eps)
     B, N, Q, P = valid.shape
     C, L = feats[0].shape[2], len(feats)
     sampled = []
@@ -117,29 +78,49 @@ def deformable_aggregation_decomposition(
     sampling_location: torch.Tensor,
     weights: torch.Tensor,
 ) -> torch.Tensor:
-    """``detr3d_ops::deformable_aggregation`` in standard operators -> (bs, num_anchor, C); the map layout
-    tensors must hold constants (their values fix the graph's slices)."""
-    shapes = spatial_shape.tolist()
-    starts = scale_start_index.tolist()
-    B, _, C = mc_ms_feat.shape
+    """``detr3d_ops::deformable_aggregation`` in standard operators -> (bs, num_anchor, C).
+
+    The map layout is read as tensors, never as Python numbers: each tap's row of mc_ms_feat is computed from
+    ``spatial_shape`` and ``scale_start_index`` (start + y W + x) and gathered, so the graph is the same whether
+    the layout is a constant, a buffer or an input of the traced program. Per camera (all its levels at once):
+    pixel (x W - 0.5, y H - 0.5), its four taps with bilinear weights, taps outside the map weighted 0 (and
+    read at the map's first row), locations outside the open unit square (or NaN) weighted 0 on every tap.
+    The layout values are not checked here (the op checks them when it runs): a map outside mc_ms_feat's rows
+    makes the runtime's Gather fail or read wrong rows."""
+    B, F_rows, C = mc_ms_feat.shape
     _, A, P, N, L, G = weights.shape
-    x, y = sampling_location[..., 0], sampling_location[..., 1]
-    valid = (x > 0) & (x < 1) & (y > 0) & (y < 1)  # (B, A, P, N); False for NaN
-    grid = torch.where(valid[..., None], sampling_location, torch.full_like(sampling_location, -1.0)) * 2 - 1
-    w = torch.where(valid[..., None, None], weights, torch.zeros_like(weights))
+    dtype = mc_ms_feat.dtype
+    x, y = sampling_location[..., 0], sampling_location[..., 1]  # (B, A, P, N)
+    valid = (x > 0) & (x < 1) & (y > 0) & (y < 1)  # False for NaN
+    half = torch.full_like(x, 0.5)
+    x, y = torch.where(valid, x, half), torch.where(valid, y, half)  # no NaN reaches the index arithmetic
+    w = torch.where(valid[..., None, None], weights, torch.zeros_like(weights))  # (B, A, P, N, L, G)
+    shapes = spatial_shape.to(torch.int64)
+    starts = scale_start_index.to(torch.int64)
+    table = mc_ms_feat.reshape(B * F_rows, C)
+    batch_row = (torch.arange(B, device=mc_ms_feat.device) * F_rows).reshape(B, 1, 1, 1, 1)
     out = None
     for n in range(N):
-        for level in range(L):
-            H, W = (int(v) for v in shapes[n][level])
-            start = int(starts[n][level])
-            fmap = mc_ms_feat[:, start : start + H * W].reshape(B, H, W, C).permute(0, 3, 1, 2)
-            sampled = F.grid_sample(
-                fmap, grid[:, :, :, n], mode="bilinear", padding_mode="zeros", align_corners=False
-            )  # (B, C, A, P)
-            wl = w[:, :, :, n, level].permute(0, 3, 1, 2)  # (B, G, A, P)
-            term = (sampled.reshape(B, G, C // G, A, P) * wl[:, :, None]).sum(-1)
-            out = term if out is None else out + term
-    return out.reshape(B, C, A).transpose(1, 2)
+        H, W, start = shapes[n, :, 0], shapes[n, :, 1], starts[n]  # (L,)
+        px = x[..., n, None] * W.to(dtype) - 0.5  # (B, A, P, L)
+        py = y[..., n, None] * H.to(dtype) - 0.5
+        x0, y0 = torch.floor(px), torch.floor(py)
+        fx, fy = px - x0, py - y0
+        x0, y0 = x0.to(torch.int64), y0.to(torch.int64)
+        rows, taps = [], []
+        for dy, wy in ((0, 1 - fy), (1, fy)):
+            for dx, wx in ((0, 1 - fx), (1, fx)):
+                tx, ty = x0 + dx, y0 + dy
+                inside = (tx >= 0) & (tx < W) & (ty >= 0) & (ty < H)
+                rows.append(torch.where(inside, start + ty * W + tx, start.expand_as(tx)))
+                taps.append(torch.where(inside, wy * wx, torch.zeros_like(wx)))
+        row = torch.stack(rows, -1) + batch_row  # (B, A, P, L, 4)
+        tap = torch.stack(taps, -1)  # (B, A, P, L, 4)
+        values = table.index_select(0, row.reshape(-1)).reshape(B, A, P * L * 4, G, C // G)
+        weight = (w[:, :, :, n, :, None, :] * tap[..., None]).reshape(B, A, P * L * 4, G, 1)
+        term = (values * weight).sum(2)  # (B, A, G, C // G)
+        out = term if out is None else out + term
+    return out.reshape(B, A, C)
 
 
 def decompositions() -> dict[torch._ops.OpOverload, Callable[..., object]]:

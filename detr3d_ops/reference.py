@@ -22,15 +22,32 @@ __all__ = ["feature_sampling", "project"]
 def project(
     args: SamplingArgs,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project every point into every camera.
+    """Project every point into every camera (`project_points` on checked arguments).
 
     Returns the normalised grid (B, N, Q, P, 2) in grid_sample's [-1, 1] convention (invalid entries set far
     outside the image) and the validity mask (B, N, Q, P).
     """
-    points, lidar2img, eps = args.reference_points, args.lidar2img, args.eps
-    if args.pc_range is not None:
-        lo = points.new_tensor(args.pc_range[:3])
-        hi = points.new_tensor(args.pc_range[3:])
+    return project_points(
+        args.reference_points, args.lidar2img, args.image_height, args.image_width, args.pc_range, args.eps
+    )
+
+
+def project_points(
+    points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_height: float,
+    image_width: float,
+    pc_range: Sequence[float] | None,
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """points (B, Q, P, 3), lidar2img (B, N, 4, 4) -> grid (B, N, Q, P, 2) (invalid: -3, all four taps
+    outside) and validity mask (B, N, Q, P), the op's projection rules. The one definition of them in plain
+    PyTorch: the reference chain's and, traced, the ONNX decomposition's (`detr3d_ops.onnx`): elementwise
+    arithmetic in the points' dtype (pc_range's span hi - lo rounded to it first, as the kernel), no
+    data-dependent control flow."""
+    if pc_range is not None:
+        lo = points.new_tensor(pc_range[:3])
+        hi = points.new_tensor(pc_range[3:])
         points = points * (hi - lo) + lo
     # Non-finite inputs are replaced before any arithmetic so that their (masked) gradients stay exactly 0.
     points_ok = torch.isfinite(points).all(-1)  # (B, Q, P)
@@ -45,8 +62,8 @@ def project(
         depth = h[..., 2]
         u = h[..., 0] / torch.clamp_min(depth, eps)
         v = h[..., 1] / torch.clamp_min(depth, eps)
-        gx = (u / args.image_width - 0.5) * 2
-        gy = (v / args.image_height - 0.5) * 2
+        gx = (u / image_width - 0.5) * 2
+        gy = (v / image_height - 0.5) * 2
         valid = (
             points_ok[:, None]
             & matrix_ok[:, :, None, None]
@@ -60,8 +77,8 @@ def project(
     safe = h.new_tensor([0.0, 0.0, 1.0])
     h = torch.where(valid[..., None], h, safe)
     depth = torch.clamp_min(h[..., 2], eps)
-    gx = (h[..., 0] / depth / args.image_width - 0.5) * 2
-    gy = (h[..., 1] / depth / args.image_height - 0.5) * 2
+    gx = (h[..., 0] / depth / image_width - 0.5) * 2
+    gy = (h[..., 1] / depth / image_height - 0.5) * 2
     grid = torch.stack((gx, gy), -1)
     grid = torch.where(valid[..., None], grid, torch.full_like(grid, -3.0))  # all four taps outside
     return grid, valid

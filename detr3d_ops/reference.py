@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -45,10 +46,9 @@ def project_points(
     PyTorch: the reference chain's and, traced, the ONNX decomposition's (`detr3d_ops.onnx`): elementwise
     arithmetic in the points' dtype (pc_range's span hi - lo rounded to it first, as the kernel), no
     data-dependent control flow."""
-    if pc_range is not None:
-        lo = points.new_tensor(pc_range[:3])
-        hi = points.new_tensor(pc_range[3:])
-        points = points * (hi - lo) + lo
+    if pc_range is not None:  # x * span + lo per axis, lo and span = hi - lo rounded to the points' dtype
+        lo, span = _range_in_dtype(pc_range, points.dtype)
+        points = torch.stack([points[..., k] * span[k] + lo[k] for k in range(3)], -1)
     # Non-finite inputs are replaced before any arithmetic so that their (masked) gradients stay exactly 0.
     points_ok = torch.isfinite(points).all(-1)  # (B, Q, P)
     matrix_ok = torch.isfinite(lidar2img[..., :3, :]).flatten(-2).all(-1)  # (B, N)
@@ -74,14 +74,24 @@ def project_points(
             & (gy > -1.0)
             & (gy < 1.0)
         )
-    safe = h.new_tensor([0.0, 0.0, 1.0])
-    h = torch.where(valid[..., None], h, safe)
-    depth = torch.clamp_min(h[..., 2], eps)
-    gx = (h[..., 0] / depth / image_width - 0.5) * 2
-    gy = (h[..., 1] / depth / image_height - 0.5) * 2
+    # Invalid entries become the harmless (0, 0, 1) (Python scalars, not tensor constants: traceable).
+    hx = torch.where(valid, h[..., 0], torch.zeros_like(depth))
+    hy = torch.where(valid, h[..., 1], torch.zeros_like(depth))
+    depth = torch.clamp_min(torch.where(valid, h[..., 2], torch.ones_like(depth)), eps)
+    gx = (hx / depth / image_width - 0.5) * 2
+    gy = (hy / depth / image_height - 0.5) * 2
     grid = torch.stack((gx, gy), -1)
     grid = torch.where(valid[..., None], grid, torch.full_like(grid, -3.0))  # all four taps outside
     return grid, valid
+
+
+def _range_in_dtype(pc_range: Sequence[float], dtype: torch.dtype) -> tuple[list[float], list[float]]:
+    """(lo, hi - lo) per axis as the kernel computes them in ``dtype`` (float32 or float64), as Python floats
+    that hold those values exactly."""
+    cast = np.float32 if dtype == torch.float32 else np.float64
+    lo = [cast(v) for v in pc_range[:3]]
+    span = [cast(cast(pc_range[k + 3]) - lo[k]) for k in range(3)]
+    return [float(v) for v in lo], [float(v) for v in span]
 
 
 def feature_sampling(

@@ -67,7 +67,7 @@ class Sparse4DAggregation(torch.nn.Module):
         points = self.key_points(anchor, instance_feature)
         # project_points: (B, N, A, P, 2), then the op's (B, A, P, N, 2)
         homogeneous = torch.cat([points, torch.ones_like(points[..., :1])], dim=-1)
-        projected = torch.matmul(projection_mat[:, :, None, None], homogeneous[:, None, ..., None]).squeeze(-1)
+        projected = torch.matmul(projection_mat[:, :, None, None], homogeneous[:, None, ..., None])[..., 0]
         points_2d = projected[..., :2] / torch.clamp(projected[..., 2:3], min=1e-5)
         points_2d = points_2d / image_wh[:, :, None, None]
         location = points_2d.permute(0, 2, 3, 1, 4)
@@ -84,7 +84,8 @@ def _inputs(seed: int = 1) -> tuple[torch.Tensor, ...]:
     gen = torch.Generator().manual_seed(seed)
     levels = [torch.randn(B, N, C, h, w, generator=gen) for h, w in LEVELS]
     instance_feature = torch.randn(B, A, C, generator=gen)
-    anchor = torch.rand(B, A, 3, generator=gen) * torch.tensor([40.0, 40.0, 2.0]) - torch.tensor([20, 20, 1.0])
+    extent = torch.tensor([20.0, 20.0, 1.0])
+    anchor = (torch.rand(B, A, 3, generator=gen) * 2 - 1) * extent
     anchor[:, :3] = 0.0  # the cameras' centre
     anchor[0, 3:6, 2] = 500.0  # far above: outside every image
     matrices = torch.stack([_pinhole(2 * math.pi * n / N, IMAGE) for n in range(N)])
@@ -131,7 +132,9 @@ def onnx_graphs(tmp_path_factory):
     def graph(layout: str):
         if layout not in made:
             path = tmp_path_factory.mktemp("aggregation") / f"{layout}.onnx"
-            export_module(Sparse4DAggregation(layout).eval(), _inputs(), path, NAMES_IN, ("features", "location"))
+            export_module(
+                Sparse4DAggregation(layout).eval(), _inputs(), path, NAMES_IN, ("features", "location")
+            )
             made[layout] = path
         return made[layout]
 

@@ -4,17 +4,18 @@
 ``ExportedProgram.run_decompositions`` (what `detr3d.export.to_onnx` runs before ``torch.onnx.export``): every
 model that calls an op exports the same way, and the exported graph holds only default-domain ONNX ops
 (MatMul-free projection arithmetic, comparisons, ``Where``, ``GridSample`` (bilinear, zeros,
-align_corners=0), ``ReduceSum``). They are the ops' contracts written once more for tracing, not for eager use:
-`detr3d_ops.reference` stays the oracle and the device fallback.
+align_corners=0), ``Gather``, ``ReduceSum``). They are the ops' contracts written once more for tracing, not
+for eager use: `detr3d_ops.reference` stays the oracle and the device fallback.
 
-- ``feature_sampling``: project (x W-span + lo per axis after pc_range, in the points' dtype as the kernel),
+- ``feature_sampling``: project (`detr3d_ops.reference.project_points`, the reference chain's own projection),
   mask (all finite, depth > eps, strictly inside -1 < g < 1), one ``GridSample`` per level at the masked grid
   (invalid projections are moved far outside the map, so they read nothing), then the masked average (divisor
   max(1, valid x L)) or the weighted sum with invalid weights zeroed.
-- ``deformable_aggregation``: one ``GridSample`` per camera and level at ``2 x location - 1``, locations
-  outside the open unit square (or NaN) contributing nothing. Its map layout (``spatial_shape``,
-  ``scale_start_index``) must be constants of the traced program (as Sparse4D's `feature_maps_format` makes
-  them): the graph has fixed map sizes.
+- ``deformable_aggregation``: per camera, each location's pixel (x W - 0.5, y H - 0.5) on every level, its
+  four taps' rows of mc_ms_feat (start + y W + x) computed from ``spatial_shape`` / ``scale_start_index`` as
+  tensors and read with one ``Gather``, bilinear weights with taps outside the map at 0, and locations outside
+  the open unit square (or NaN) weighted 0. The layout is never read as Python numbers, so it may be a
+  constant, a buffer or an input of the traced program (torch.export keeps all three as tensors).
 """
 
 from __future__ import annotations

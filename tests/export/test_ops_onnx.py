@@ -1,5 +1,5 @@
 """The custom ops' ONNX forms against the ops: feature_sampling's decomposition (with points behind the camera,
-outside every image, NaN in lidar2img and in the points), deformable_aggregation's, DCNv2 as DeformConv (the
+outside every image, NaN in lidar2img and in the points), deformable_aggregation's (eagerly), DCNv2 as DeformConv (the
 offset order), and the 4x4 inverse the proposals need. Each graph runs in onnxruntime and OpenVINO (CPU)."""
 
 from __future__ import annotations
@@ -83,8 +83,8 @@ def test_feature_sampling_graph_equals_the_op(tmp_path, runtime, weighted):
 
 
 def test_deformable_aggregation_decomposition_equals_the_op():
-    """The decomposition the exporter applies, run eagerly against the fused op (the map layout is read from
-    constants; through torch.export the layout tensors are not constants yet: see docs/export.md)."""
+    """The decomposition the exporter applies, run eagerly against the fused op (exported models that call the
+    op: test_aggregation_export.py)."""
     gen = torch.Generator().manual_seed(1)
     shapes = torch.tensor([[[6, 8], [3, 4]], [[6, 8], [3, 4]]])
     starts = torch.tensor([[0, 48], [60, 108]])

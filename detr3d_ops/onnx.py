@@ -85,8 +85,8 @@ def deformable_aggregation_decomposition(
     ``spatial_shape`` and ``scale_start_index`` (start + y W + x) and gathered, so the graph is the same whether
     the layout is a constant, a buffer or an input of the traced program. Per camera (all its levels at once):
     pixel (x W - 0.5, y H - 0.5), its four taps with bilinear weights, taps outside the map weighted 0 (and
-    read at the map's first row), locations outside the open unit square (or NaN) weighted 0 on every tap.
-    The layout values are not checked here (the op checks them when it runs): a map outside mc_ms_feat's rows
+    read at the map's first row: a NaN there would reach the output as NaN x 0, where the op reads nothing),
+    locations outside the open unit square (or NaN) weighted 0 on every tap. The layout values are not checked here (the op checks them when it runs): a map outside mc_ms_feat's rows
     makes the runtime's Gather fail or read wrong rows."""
     B, F_rows, C = mc_ms_feat.shape
     _, A, P, N, L, G = weights.shape
@@ -100,7 +100,7 @@ def deformable_aggregation_decomposition(
     starts = scale_start_index.to(torch.int64)
     table = mc_ms_feat.reshape(B * F_rows, C)
     batch_row = (torch.arange(B, device=mc_ms_feat.device) * F_rows).reshape(B, 1, 1, 1, 1)
-    out = None
+    out = mc_ms_feat.new_zeros((B, A, G, C // G))  # also the answer without cameras
     for n in range(N):
         H, W, start = shapes[n, :, 0], shapes[n, :, 1], starts[n]  # (L,)
         px = x[..., n, None] * W.to(dtype) - 0.5  # (B, A, P, L)
@@ -119,8 +119,7 @@ def deformable_aggregation_decomposition(
         tap = torch.stack(taps, -1)  # (B, A, P, L, 4)
         values = table.index_select(0, row.reshape(-1)).reshape(B, A, P * L * 4, G, C // G)
         weight = (w[:, :, :, n, :, None, :] * tap[..., None]).reshape(B, A, P * L * 4, G, 1)
-        term = (values * weight).sum(2)  # (B, A, G, C // G)
-        out = term if out is None else out + term
+        out = out + (values * weight).sum(2)  # (B, A, G, C // G)
     return out.reshape(B, A, C)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -22,16 +23,32 @@ __all__ = ["feature_sampling", "project"]
 def project(
     args: SamplingArgs,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Project every point into every camera.
+    """Project every point into every camera (`project_points` on checked arguments).
 
     Returns the normalised grid (B, N, Q, P, 2) in grid_sample's [-1, 1] convention (invalid entries set far
     outside the image) and the validity mask (B, N, Q, P).
     """
-    points, lidar2img, eps = args.reference_points, args.lidar2img, args.eps
-    if args.pc_range is not None:
-        lo = points.new_tensor(args.pc_range[:3])
-        hi = points.new_tensor(args.pc_range[3:])
-        points = points * (hi - lo) + lo
+    return project_points(
+        args.reference_points, args.lidar2img, args.image_height, args.image_width, args.pc_range, args.eps
+    )
+
+
+def project_points(
+    points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_height: float,
+    image_width: float,
+    pc_range: Sequence[float] | None,
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """points (B, Q, P, 3), lidar2img (B, N, 4, 4) -> grid (B, N, Q, P, 2) (invalid: -3, all four taps
+    outside) and validity mask (B, N, Q, P), the op's projection rules. The one definition of them in plain
+    PyTorch: the reference chain's and, traced, the ONNX decomposition's (`detr3d_ops.onnx`): elementwise
+    arithmetic in the points' dtype (pc_range's span hi - lo rounded to it first, as the kernel), no
+    data-dependent control flow."""
+    if pc_range is not None:  # x * span + lo per axis, lo and span = hi - lo rounded to the points' dtype
+        lo, span = _range_in_dtype(pc_range, points.dtype)
+        points = torch.stack([points[..., k] * span[k] + lo[k] for k in range(3)], -1)
     # Non-finite inputs are replaced before any arithmetic so that their (masked) gradients stay exactly 0.
     points_ok = torch.isfinite(points).all(-1)  # (B, Q, P)
     matrix_ok = torch.isfinite(lidar2img[..., :3, :]).flatten(-2).all(-1)  # (B, N)
@@ -45,8 +62,8 @@ def project(
         depth = h[..., 2]
         u = h[..., 0] / torch.clamp_min(depth, eps)
         v = h[..., 1] / torch.clamp_min(depth, eps)
-        gx = (u / args.image_width - 0.5) * 2
-        gy = (v / args.image_height - 0.5) * 2
+        gx = (u / image_width - 0.5) * 2
+        gy = (v / image_height - 0.5) * 2
         valid = (
             points_ok[:, None]
             & matrix_ok[:, :, None, None]
@@ -57,14 +74,24 @@ def project(
             & (gy > -1.0)
             & (gy < 1.0)
         )
-    safe = h.new_tensor([0.0, 0.0, 1.0])
-    h = torch.where(valid[..., None], h, safe)
-    depth = torch.clamp_min(h[..., 2], eps)
-    gx = (h[..., 0] / depth / args.image_width - 0.5) * 2
-    gy = (h[..., 1] / depth / args.image_height - 0.5) * 2
+    # Invalid entries become the harmless (0, 0, 1) (Python scalars, not tensor constants: traceable).
+    hx = torch.where(valid, h[..., 0], torch.zeros_like(depth))
+    hy = torch.where(valid, h[..., 1], torch.zeros_like(depth))
+    depth = torch.clamp_min(torch.where(valid, h[..., 2], torch.ones_like(depth)), eps)
+    gx = (hx / depth / image_width - 0.5) * 2
+    gy = (hy / depth / image_height - 0.5) * 2
     grid = torch.stack((gx, gy), -1)
     grid = torch.where(valid[..., None], grid, torch.full_like(grid, -3.0))  # all four taps outside
     return grid, valid
+
+
+def _range_in_dtype(pc_range: Sequence[float], dtype: torch.dtype) -> tuple[list[float], list[float]]:
+    """(lo, hi - lo) per axis as the kernel computes them in ``dtype`` (float32 or float64), as Python floats
+    that hold those values exactly."""
+    cast = np.float32 if dtype == torch.float32 else np.float64
+    lo = [cast(v) for v in pc_range[:3]]
+    span = [cast(cast(pc_range[k + 3]) - lo[k]) for k in range(3)]
+    return [float(v) for v in lo], [float(v) for v in span]
 
 
 def feature_sampling(

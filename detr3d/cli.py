@@ -246,6 +246,38 @@ def _add_checkpoint_args(p: argparse.ArgumentParser) -> None:
     _add_threads(p)
 
 
+def _add_runtime_args(p: argparse.ArgumentParser) -> None:
+    """``--runtime`` / ``--onnx`` of ``predict`` and ``evaluate`` (read by `_predictor`)."""
+    p.add_argument(
+        "--runtime",
+        default="torch",
+        choices=("torch", "onnxruntime", "openvino"),
+        help="what runs the model: torch (the checkpoint, default) or an exported --onnx graph, in batches "
+        "of the graph's batch size; the checkpoint still gives the dataset settings and normalisation",
+    )
+    p.add_argument("--onnx", help="the graph of detr3d export (with --runtime onnxruntime/openvino)")
+
+
+def _predictor(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
+    """(what runs the model, the checkpoint, the inference batch size): the checkpoint's model on
+    ``--device`` in batches of 1, or with ``--runtime`` the ``--onnx`` graph (`RuntimeModel`, CPU) in batches
+    of the graph's own batch size (the last partial batch is padded inside and the padding dropped)."""
+    if args.runtime == "torch":
+        if args.onnx is not None:
+            raise UsageError("--onnx: give --runtime onnxruntime or openvino too")
+        model, ckpt = _checkpoint_model(args)
+        return model, ckpt, 1
+    if args.onnx is None:
+        raise UsageError(f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export)")
+    if args.device != "cpu":
+        raise UsageError(f"--device {args.device}: --runtime {args.runtime} runs on the CPU; drop --device")
+    from detr3d.export.runtime import RuntimeModel
+
+    _, ckpt = _checkpoint_model(args)  # the checks of the checkpoint and of --normalization, as for torch
+    model = RuntimeModel(args.onnx, args.runtime, threads=torch.get_num_threads())
+    return model, ckpt, model.batch_size
+
+
 def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:
     """The flags ``names`` (dests), where given, are positive and fit int64 (they become sizes, indices)."""
     for name in names:
@@ -315,15 +347,19 @@ def _print_result(result: dict[str, Any]) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    model, ckpt = _checkpoint_model(args)
-    output = (
-        Path(args.checkpoint).parent / f"metrics_{args.split}.json" if args.output is None else args.output
-    )
-    output = check_output_path(output, "--output")
+    if args.per_layer and args.runtime != "torch":
+        raise UsageError(
+            f"--per-layer: not with --runtime {args.runtime} (the graph has the last layer only)"
+        )
+    model, ckpt, batch_size = _predictor(args)
+    suffix = "" if args.runtime == "torch" else f"_{args.runtime}"
+    default = Path(args.checkpoint).parent / f"metrics_{args.split}{suffix}.json"
+    output = check_output_path(default if args.output is None else args.output, "--output")
     dataset = _eval_dataset(args, ckpt)
     result = evaluate_model(
         model,
         dataset,
+        batch_size,
         per_layer=args.per_layer,
         overlap=args.overlap,
         overlap_gt=args.overlap_gt,
@@ -332,6 +368,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )
     result["checkpoint"] = {"path": str(args.checkpoint), "step": ckpt.get("step")}
     result["dataset"] = {"split": args.split, "num_samples": len(dataset), "image_scale": dataset.image_scale}
+    if args.runtime != "torch":
+        result["runtime"] = {"name": args.runtime, "onnx": str(args.onnx), "batch_size": batch_size}
     _print_result(result)
     write_json(output, result)
     print(f"metrics written to {output}")
@@ -342,17 +380,9 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     if args.max_num > 500:
         raise UsageError("--max-num: nuScenes submissions allow at most 500 boxes per sample")
     check_output_path(args.output, "--output")
-    model, ckpt = _checkpoint_model(args)
+    model, ckpt, batch_size = _predictor(args)
     dataset = _eval_dataset(args, ckpt)
-    if args.runtime != "torch":
-        if args.onnx is None:
-            raise UsageError(f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export)")
-        from detr3d.export.runtime import RuntimeModel
-
-        model = RuntimeModel(args.onnx, args.runtime, threads=torch.get_num_threads())
-    elif args.onnx is not None:
-        raise UsageError("--onnx: give --runtime onnxruntime or openvino too")
-    results = predict(model, dataset, frame=args.frame, max_num=args.max_num, progress=True)
+    results = predict(model, dataset, batch_size, frame=args.frame, max_num=args.max_num, progress=True)
     if args.data == "nuscenes":
         write_submission(results, args.output, sample_tokens=dataset.sample_tokens)
     else:
@@ -369,23 +399,30 @@ def _checkpoint_image_size(ckpt: dict[str, Any]) -> tuple[int, int]:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from detr3d.export import to_onnx  # the export extra is imported only here
+    from detr3d.export.onnx import MAX_BATCH
 
     out = check_output_path(args.out, "--out")
     if out.exists() and not args.force:
         raise UsageError(f"--out {str(out)!r}: exists; give --force to replace it")
+    _checked_positive(args, ("max_num",))
+    if not 1 <= args.batch_size <= MAX_BATCH:
+        raise UsageError(
+            f"--batch-size: expected a whole number from 1 to {MAX_BATCH}, got {args.batch_size}"
+        )
     model, ckpt = model_from_checkpoint(args.checkpoint)
     image_size = tuple(args.image_size) if args.image_size else _checkpoint_image_size(ckpt)
     if any(v <= 0 or v % 32 for v in image_size):
         raise UsageError(
             f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}"
         )
-    _checked_positive(args, ("max_num",))
-    report = to_onnx(model, out, image_size, opset=args.opset, max_num=args.max_num)
-    norm = model.normalization
+    report = to_onnx(
+        model, out, image_size, opset=args.opset, batch_size=args.batch_size, max_num=args.max_num
+    )
+    norm, b, n = model.normalization, args.batch_size, model.head.num_cams
     print(
-        f"wrote {report.summary()}\ninputs: images (1, {model.head.num_cams}, 3, {image_size[0]}, {image_size[1]}) "
+        f"wrote {report.summary()}\ninputs: images ({b}, {n}, 3, {image_size[0]}, {image_size[1]}) "
         f"float32 normalised (mean {norm.mean}, std {norm.std}, {'BGR' if norm.to_bgr else 'RGB'}), "
-        f"lidar2img (1, {model.head.num_cams}, 4, 4) float32; outputs: boxes, scores, labels, queries, "
+        f"lidar2img ({b}, {n}, 4, 4) float32; outputs: boxes, scores, labels, queries, "
         "cls_logits, box_codes"
     )
     return 0
@@ -505,7 +542,11 @@ def _parser() -> argparse.ArgumentParser:
         choices=("auto", "centre"),
         help="gt in the subset: auto = seen (pixels) by >= 2 cameras when known, centre = centre projection",
     )
-    p.add_argument("--output", help="metrics JSON (default: CHECKPOINT_DIR/metrics_SPLIT.json)")
+    p.add_argument(
+        "--output",
+        help="metrics JSON (default: CHECKPOINT_DIR/metrics_SPLIT.json, with --runtime metrics_SPLIT_RUNTIME.json)",
+    )
+    _add_runtime_args(p)
 
     p = sub.add_parser("predict", help="a submission file")
     _add_checkpoint_args(p)
@@ -513,13 +554,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--frame", default="global", choices=("global", "lidar"), help="global for nuScenes submissions"
     )
-    p.add_argument(
-        "--runtime",
-        default="torch",
-        choices=("torch", "onnxruntime", "openvino"),
-        help="what runs the model: torch (the checkpoint, default) or an exported --onnx graph",
-    )
-    p.add_argument("--onnx", help="the graph of detr3d export (with --runtime onnxruntime/openvino)")
+    _add_runtime_args(p)
 
     p = sub.add_parser("export", help="a checkpoint as an ONNX graph of standard ops (docs/export.md)")
     p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo, or a converted one")
@@ -533,6 +568,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--opset", type=int, default=20, help="ONNX opset (>= 19, for DeformConv; default 20)")
     p.add_argument("--max-num", type=int, default=300, help="top-K boxes of the graph's decode (default 300)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=1,
+        help="samples per graph call, fixed in the graph (default 1); predict/evaluate --runtime use it",
+    )
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     _add_threads(p)
 

@@ -39,6 +39,8 @@ OUTPUT_NAMES = ("boxes", "scores", "labels", "queries", "cls_logits", "box_codes
 #: DeformConv (DCNv2) entered the default ONNX domain in opset 19; GridSample (bilinear) in 16.
 MIN_OPSET = 19
 DEFAULT_OPSET = 20
+#: The largest batch `to_onnx` traces (a sanity bound: each sample is N camera images held at once).
+MAX_BATCH = 1024
 
 
 class GraphModule(nn.Module):
@@ -131,13 +133,16 @@ def to_onnx(
     max_num: int = 300,
 ) -> ExportReport:
     """Write ``model`` (eval mode is set) as an ONNX graph of default-domain ops to ``path`` (atomically: a
-    temporary file renamed into place) for ``batch_size`` x its cameras x 3 x ``image_size`` (H, W) images.
+    temporary file renamed into place) for ``batch_size`` x its cameras x 3 x ``image_size`` (H, W) images
+    (the batch is part of the graph's input shapes; `detr3d.export.runtime.RuntimeModel` reads it back).
     Returns the `ExportReport`. Needs the ``export`` extra (onnx, onnxscript)."""
     height, width = _check_image_size(image_size)
     if not isinstance(opset, int) or opset < MIN_OPSET:
         raise ValueError(f"opset: expected an int >= {MIN_OPSET} (DeformConv, GridSample), got {opset!r}")
     if not isinstance(max_num, int) or max_num < 1:
         raise ValueError(f"max_num: expected a positive int, got {max_num!r}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or not 1 <= batch_size <= MAX_BATCH:
+        raise ValueError(f"batch_size: expected an int from 1 to {MAX_BATCH}, got {batch_size!r}")
     try:
         import onnx  # noqa: F401
         import onnxscript  # noqa: F401

@@ -1,9 +1,10 @@
-"""An exported graph run by ONNX Runtime or OpenVINO (CPU): `load_runtime` -> a callable on numpy inputs."""
+"""An exported graph run by ONNX Runtime or OpenVINO (CPU): `load_runtime` -> a callable on numpy inputs,
+and `RuntimeModel`, that callable in the place of the eager model for `detr3d.evaluation.inference`."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -11,14 +12,35 @@ from torch import Tensor
 
 from detr3d.export.onnx import INPUT_NAMES, OUTPUT_NAMES
 
-__all__ = ["RUNTIMES", "RuntimeModel", "load_runtime"]
+__all__ = ["RUNTIMES", "GraphRunner", "RuntimeModel", "load_runtime"]
 
 RUNTIMES = ("onnxruntime", "openvino")
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 
 
-def _onnxruntime(path: str, threads: int | None) -> Runner:
+class GraphRunner:
+    """``run(images, lidar2img) -> {output name: array}`` of a loaded graph, with the graph's fixed input
+    shapes (``input_shapes``: {input name: shape}), so that callers can fit their batches to it."""
+
+    def __init__(self, run: Runner, input_shapes: dict[str, tuple[int, ...]]) -> None:
+        self._run = run
+        self.input_shapes = input_shapes
+
+    def __call__(self, images: np.ndarray, lidar2img: np.ndarray) -> dict[str, np.ndarray]:
+        return self._run(images, lidar2img)
+
+
+def _static_shape(name: str, dims: Sequence[object]) -> tuple[int, ...]:
+    """A graph input's shape as ints; a symbolic dimension is an error (`to_onnx` writes fixed shapes)."""
+    if not all(isinstance(d, int) for d in dims):
+        raise ValueError(
+            f"input {name!r}: expected a fixed shape (detr3d export writes one), got {list(dims)}"
+        )
+    return tuple(int(d) for d in dims)
+
+
+def _onnxruntime(path: str, threads: int | None) -> GraphRunner:
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -32,10 +54,10 @@ def _onnxruntime(path: str, threads: int | None) -> Runner:
         outputs = session.run(list(OUTPUT_NAMES), dict(zip(INPUT_NAMES, (images, lidar2img), strict=True)))
         return dict(zip(OUTPUT_NAMES, outputs, strict=True))
 
-    return run
+    return GraphRunner(run, {i.name: _static_shape(i.name, i.shape) for i in session.get_inputs()})
 
 
-def _openvino(path: str, threads: int | None) -> Runner:
+def _openvino(path: str, threads: int | None) -> GraphRunner:
     import openvino as ov
 
     config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
@@ -47,7 +69,12 @@ def _openvino(path: str, threads: int | None) -> Runner:
         result = compiled(dict(zip(INPUT_NAMES, (images, lidar2img), strict=True)))
         return {name: np.asarray(result[compiled.output(name)]) for name in OUTPUT_NAMES}
 
-    return run
+    shapes = {}
+    for port in compiled.inputs:
+        shape = port.get_partial_shape()
+        dims = [d.get_length() if d.is_static else str(d) for d in shape]
+        shapes[port.get_any_name()] = _static_shape(port.get_any_name(), dims)
+    return GraphRunner(run, shapes)
 
 
 _LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino}
@@ -70,11 +97,19 @@ def load_runtime(path: str | os.PathLike, runtime: str = "onnxruntime", threads:
 class RuntimeModel:
     """An exported graph in a runtime, called like the model by `detr3d.evaluation.inference`:
     ``model(images, lidar2img, image_size)`` -> ``[{"cls_logits", "box_code"}]`` (the last layer only), so
-    the decode, range filter and result dicts are the eager model's own code."""
+    the decode, range filter and result dicts are the eager model's own code.
+
+    The graph's batch size is fixed at export (``batch_size``, read from its ``images`` input): a call with
+    another batch runs in chunks of it, the last one padded with copies of its last sample, and the padded
+    rows are dropped from the outputs. Runners without ``input_shapes`` are taken to have batch 1."""
 
     def __init__(self, path: str | os.PathLike, runtime: str = "onnxruntime", threads: int | None = None):
         self.path, self.runtime = str(path), runtime
         self._run = load_runtime(path, runtime, threads)
+        shapes = getattr(self._run, "input_shapes", None) or {}
+        self.input_shapes: dict[str, tuple[int, ...]] = dict(shapes)
+        images = self.input_shapes.get(INPUT_NAMES[0])
+        self.batch_size = images[0] if images else 1
         self._param = torch.nn.Parameter(torch.zeros(()), requires_grad=False)
         self.training = False
 
@@ -89,17 +124,44 @@ class RuntimeModel:
     def parameters(self):
         yield self._param
 
-    def __call__(self, images: Tensor, lidar2img: Tensor, image_size=None) -> list[dict[str, Tensor]]:
+    def _check_shapes(self, images: Tensor, lidar2img: Tensor) -> None:
+        """Cameras and image size as the graph's (its batch is fitted by chunks and padding)."""
+        for name, tensor in zip(INPUT_NAMES, (images, lidar2img), strict=True):
+            expected = self.input_shapes.get(name)
+            if expected is not None and (tensor.dim() != len(expected) or tensor.shape[1:] != expected[1:]):
+                raise ValueError(
+                    f"runtime {self.runtime}: {self.path!r} takes {name} (B, {', '.join(map(str, expected[1:]))}) "
+                    f"(cameras and image size fixed at export), got {tuple(tensor.shape)}"
+                )
+        if images.shape[0] != lidar2img.shape[0]:
+            raise ValueError(
+                f"images / lidar2img: expected the same batch, got {images.shape[0]} and {lidar2img.shape[0]}"
+            )
+
+    def _run_batch(self, images: np.ndarray, lidar2img: np.ndarray) -> dict[str, np.ndarray]:
         try:
-            out = self._run(images.float().contiguous().numpy(), lidar2img.float().contiguous().numpy())
+            return self._run(images, lidar2img)
         except Exception as err:  # a shape the graph was not exported for, ...
             raise ValueError(
-                f"runtime {self.runtime}: {self.path!r} refused images {tuple(images.shape)} / lidar2img "
-                f"{tuple(lidar2img.shape)} (the graph has a fixed batch, camera count and image size): {err}"
+                f"runtime {self.runtime}: {self.path!r} refused images {images.shape} / lidar2img "
+                f"{lidar2img.shape} (the graph has a fixed batch, camera count and image size): {err}"
             ) from err
+
+    def __call__(self, images: Tensor, lidar2img: Tensor, image_size=None) -> list[dict[str, Tensor]]:
+        self._check_shapes(images, lidar2img)
+        images = images.float().contiguous().numpy()
+        lidar2img = lidar2img.float().contiguous().numpy()
+        size, step = images.shape[0], self.batch_size
+        chunks: list[dict[str, np.ndarray]] = []
+        for start in range(0, size, step):
+            rows = min(step, size - start)
+            pad = [start + rows - 1] * (step - rows)  # copies of the chunk's last sample
+            index = np.r_[start : start + rows, pad].astype(np.int64)
+            out = self._run_batch(images[index], lidar2img[index])
+            chunks.append({key: out[key][:rows] for key in ("cls_logits", "box_codes")})
         return [
             {
-                "cls_logits": torch.from_numpy(out["cls_logits"]),
-                "box_code": torch.from_numpy(out["box_codes"]),
+                "cls_logits": torch.from_numpy(np.concatenate([c["cls_logits"] for c in chunks])),
+                "box_code": torch.from_numpy(np.concatenate([c["box_codes"] for c in chunks])),
             }
         ]

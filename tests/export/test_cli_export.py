@@ -72,3 +72,43 @@ def test_unknown_runtime_and_unloadable_graph(tmp_path):
     bad.write_bytes(b"not a graph")
     with pytest.raises(ValueError, match="runtime onnxruntime: cannot load"):
         load_runtime(bad, "onnxruntime")
+
+
+@pytest.mark.parametrize("batch", ["0", "-2", "1025"])
+def test_export_batch_size_is_validated(tmp_path, checkpoint, capsys, batch):
+    out = tmp_path / "model.onnx"
+    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(out), "--batch-size", batch]) == 2
+    assert "--batch-size: expected a whole number from 1 to 1024" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("batch", [0, 2.0, True, "2"])
+def test_to_onnx_batch_size_is_validated(tmp_path, checkpoint, batch):
+    from detr3d import load_model
+    from detr3d.export import to_onnx
+
+    with pytest.raises(ValueError, match="batch_size: expected an int from 1 to 1024"):
+        to_onnx(load_model(checkpoint), tmp_path / "model.onnx", (64, 64), batch_size=batch)
+    assert not (tmp_path / "model.onnx").exists()
+
+
+def test_evaluate_runtime_flags(tmp_path, checkpoint, capsys):
+    """evaluate shares predict's --runtime / --onnx (and their checks); --per-layer and a GPU are refused."""
+    args = [
+        "evaluate",
+        "--checkpoint",
+        str(checkpoint),
+        "--num-samples",
+        "1",
+        "--output",
+        str(tmp_path / "m.json"),
+    ]
+    assert main([*args, "--runtime", "openvino"]) == 2
+    assert "--runtime openvino: needs --onnx" in capsys.readouterr().err
+    assert main([*args, "--onnx", "model.onnx"]) == 2
+    assert "--onnx: give --runtime" in capsys.readouterr().err
+    assert main([*args, "--runtime", "onnxruntime", "--onnx", "model.onnx", "--per-layer"]) == 2
+    assert "--per-layer: not with --runtime onnxruntime" in capsys.readouterr().err
+    assert main([*args, "--runtime", "onnxruntime", "--onnx", "model.onnx", "--device", "cuda"]) == 2
+    assert "--device cuda: --runtime onnxruntime runs on the CPU" in capsys.readouterr().err
+    assert not (tmp_path / "m.json").exists()

@@ -4,7 +4,7 @@
 shorthands for config keys, `CONFIG_FLAGS`); ``demo`` is ``train --config demo`` followed by the evaluation
 on the val split. ``evaluate``, ``predict`` and ``visualize`` read a checkpoint; ``prepare-synthetic-nuscenes``,
 ``nuscenes-eval`` and ``convert-checkpoint`` serve the nuScenes path; ``export`` writes an ONNX graph
-(``predict --runtime`` runs it). ``main(argv)`` returns the exit code
+(``predict --runtime`` and ``evaluate --runtime`` run it). ``main(argv)`` returns the exit code
 (0 success, 2 bad input, 3 training diverged), so it also runs in-process.
 """
 
@@ -275,7 +275,7 @@ def _predictor(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
 
     _, ckpt = _checkpoint_model(args)  # the checks of the checkpoint and of --normalization, as for torch
     model = RuntimeModel(args.onnx, args.runtime, threads=torch.get_num_threads())
-    return model, ckpt, model.batch_size
+    return model, ckpt, model.batch_size or 1  # a symbolic batch (a graph not of detr3d export): 1
 
 
 def _checked_positive(args: argparse.Namespace, names: Sequence[str]) -> None:

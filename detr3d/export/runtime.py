@@ -21,9 +21,10 @@ Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 
 class GraphRunner:
     """``run(images, lidar2img) -> {output name: array}`` of a loaded graph, with the graph's fixed input
-    shapes (``input_shapes``: {input name: shape}), so that callers can fit their batches to it."""
+    shapes (``input_shapes``: {input name: shape}, None for a symbolic dimension), so that callers can fit
+    their batches to it."""
 
-    def __init__(self, run: Runner, input_shapes: dict[str, tuple[int, ...]]) -> None:
+    def __init__(self, run: Runner, input_shapes: dict[str, tuple[int | None, ...]]) -> None:
         self._run = run
         self.input_shapes = input_shapes
 
@@ -31,13 +32,9 @@ class GraphRunner:
         return self._run(images, lidar2img)
 
 
-def _static_shape(name: str, dims: Sequence[object]) -> tuple[int, ...]:
-    """A graph input's shape as ints; a symbolic dimension is an error (`to_onnx` writes fixed shapes)."""
-    if not all(isinstance(d, int) for d in dims):
-        raise ValueError(
-            f"input {name!r}: expected a fixed shape (detr3d export writes one), got {list(dims)}"
-        )
-    return tuple(int(d) for d in dims)
+def _shape(dims: Sequence[object]) -> tuple[int | None, ...]:
+    """A graph input's shape: ints, None for a symbolic dimension (`to_onnx` writes none; other graphs may)."""
+    return tuple(d if isinstance(d, int) and d >= 0 else None for d in dims)
 
 
 def _onnxruntime(path: str, threads: int | None) -> GraphRunner:
@@ -54,7 +51,7 @@ def _onnxruntime(path: str, threads: int | None) -> GraphRunner:
         outputs = session.run(list(OUTPUT_NAMES), dict(zip(INPUT_NAMES, (images, lidar2img), strict=True)))
         return dict(zip(OUTPUT_NAMES, outputs, strict=True))
 
-    return GraphRunner(run, {i.name: _static_shape(i.name, i.shape) for i in session.get_inputs()})
+    return GraphRunner(run, {i.name: _shape(i.shape) for i in session.get_inputs()})
 
 
 def _openvino(path: str, threads: int | None) -> GraphRunner:
@@ -69,11 +66,12 @@ def _openvino(path: str, threads: int | None) -> GraphRunner:
         result = compiled(dict(zip(INPUT_NAMES, (images, lidar2img), strict=True)))
         return {name: np.asarray(result[compiled.output(name)]) for name in OUTPUT_NAMES}
 
-    shapes = {}
-    for port in compiled.inputs:
-        shape = port.get_partial_shape()
-        dims = [d.get_length() if d.is_static else str(d) for d in shape]
-        shapes[port.get_any_name()] = _static_shape(port.get_any_name(), dims)
+    shapes = {
+        port.get_any_name(): _shape(
+            [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
+        )
+        for port in compiled.inputs
+    }
     return GraphRunner(run, shapes)
 
 
@@ -82,7 +80,8 @@ _LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino}
 
 def load_runtime(path: str | os.PathLike, runtime: str = "onnxruntime", threads: int | None = None) -> Runner:
     """The graph at ``path`` (written by `detr3d.export.to_onnx`) loaded by ``runtime`` on the CPU ->
-    ``run(images, lidar2img)`` returning {output name: array}. A missing runtime package or an op the
+    ``run(images, lidar2img)`` returning {output name: array} (a `GraphRunner`: also the graph's
+    ``input_shapes``). A missing runtime package or an op the
     runtime cannot load is one error naming the runtime (and the runtime's own words on the op)."""
     if runtime not in _LOADERS:
         raise ValueError(f"runtime: expected one of {RUNTIMES}, got {runtime!r}")
@@ -101,15 +100,16 @@ class RuntimeModel:
 
     The graph's batch size is fixed at export (``batch_size``, read from its ``images`` input): a call with
     another batch runs in chunks of it, the last one padded with copies of its last sample, and the padded
-    rows are dropped from the outputs. Runners without ``input_shapes`` are taken to have batch 1."""
+    rows are dropped from the outputs. With a symbolic batch dimension (``batch_size`` None) every batch is
+    passed through whole; runners without ``input_shapes`` are taken to have batch 1."""
 
     def __init__(self, path: str | os.PathLike, runtime: str = "onnxruntime", threads: int | None = None):
         self.path, self.runtime = str(path), runtime
         self._run = load_runtime(path, runtime, threads)
         shapes = getattr(self._run, "input_shapes", None) or {}
-        self.input_shapes: dict[str, tuple[int, ...]] = dict(shapes)
+        self.input_shapes: dict[str, tuple[int | None, ...]] = dict(shapes)
         images = self.input_shapes.get(INPUT_NAMES[0])
-        self.batch_size = images[0] if images else 1
+        self.batch_size: int | None = images[0] if images else 1
         self._param = torch.nn.Parameter(torch.zeros(()), requires_grad=False)
         self.training = False
 
@@ -128,11 +128,19 @@ class RuntimeModel:
         """Cameras and image size as the graph's (its batch is fitted by chunks and padding)."""
         for name, tensor in zip(INPUT_NAMES, (images, lidar2img), strict=True):
             expected = self.input_shapes.get(name)
-            if expected is not None and (tensor.dim() != len(expected) or tensor.shape[1:] != expected[1:]):
+            if expected is None:
+                continue
+            fits = tensor.dim() == len(expected) and all(
+                e is None or e == got for e, got in zip(expected[1:], tensor.shape[1:], strict=True)
+            )
+            if not fits:
+                dims = ", ".join("?" if e is None else str(e) for e in expected[1:])
                 raise ValueError(
-                    f"runtime {self.runtime}: {self.path!r} takes {name} (B, {', '.join(map(str, expected[1:]))}) "
+                    f"runtime {self.runtime}: {self.path!r} takes {name} (B, {dims}) "
                     f"(cameras and image size fixed at export), got {tuple(tensor.shape)}"
                 )
+        if images.dim() == 0 or images.shape[0] == 0:
+            raise ValueError(f"images: expected (B, N, 3, H, W) with B >= 1, got {tuple(images.shape)}")
         if images.shape[0] != lidar2img.shape[0]:
             raise ValueError(
                 f"images / lidar2img: expected the same batch, got {images.shape[0]} and {lidar2img.shape[0]}"
@@ -151,7 +159,8 @@ class RuntimeModel:
         self._check_shapes(images, lidar2img)
         images = images.float().contiguous().numpy()
         lidar2img = lidar2img.float().contiguous().numpy()
-        size, step = images.shape[0], self.batch_size
+        size = images.shape[0]
+        step = self.batch_size or max(size, 1)
         chunks: list[dict[str, np.ndarray]] = []
         for start in range(0, size, step):
             rows = min(step, size - start)

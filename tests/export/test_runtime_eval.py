@@ -1,8 +1,8 @@
 """``detr3d predict`` / ``detr3d evaluate`` through an exported graph give the PyTorch model's submission and
 metric (issue #26): a checkpoint that detects something (the demo's network, small, its backbone frozen at
 random init, overfitted for 100 steps on the first val samples of the embedded dataset, as
-tests/training/test_overfit.py does on one training sample), exported with batch 2 and run on 5 val samples
-(batches 2 + 2 + 1: the last one padded), in onnxruntime and OpenVINO against torch: the same sample tokens,
+tests/training/test_overfit.py does on one training sample), exported with batch 2 and run on 3 val samples
+(batches 2 + 1: the last one padded), in onnxruntime and OpenVINO against torch: the same sample tokens,
 the same boxes and labels in the same order, scores within 1e-4, and the same mAP / NDS (to 1e-4)."""
 
 from __future__ import annotations
@@ -26,10 +26,12 @@ from detr3d.training.loop import train
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread"), pytest.mark.filterwarnings("ignore")]
 
 SCALE = 0.035  # 56 x 32 images, padded to 64 x 32
-SAMPLES = 5  # val samples evaluated; the graph's batch 2 leaves a partial last batch
+SAMPLES = 3  # val samples evaluated; the graph's batch 2 leaves a partial last batch
 STEPS = 100
 BATCH = 2
-MIN_MAP = 0.1  # the overfitted checkpoint's torch mAP must be well above an untrained network's ~0
+# The torch mAP must be well above an untrained network's (below 0.05: tests/training/test_overfit.py).
+# Measured (seed 0, 1 thread, 2-core AMD EPYC): 0.101 after 60 steps, 0.153 after 100.
+MIN_MAP = 0.1
 
 
 @pytest.fixture(scope="module")

@@ -22,11 +22,13 @@ def _per_sample(images: np.ndarray, lidar2img: np.ndarray) -> tuple[np.ndarray, 
     return a[:, None, None] + grid, b[:, None, None] * grid
 
 
-def _fake(batch: int, calls: list[int]):
+def _fake(batch: int | None, calls: list[int]):
+    """A runner of a graph with batch ``batch`` (None: symbolic) that records its call batches."""
     shapes = {"images": (batch, CAMS, 3, H, W), "lidar2img": (batch, CAMS, 4, 4)}
 
     def run(images: np.ndarray, lidar2img: np.ndarray) -> dict[str, np.ndarray]:
-        assert images.shape == shapes["images"] and lidar2img.shape == shapes["lidar2img"]  # as a real graph
+        for name, array in (("images", images), ("lidar2img", lidar2img)):  # refused as a real graph would
+            assert batch is None or array.shape == shapes[name], (name, array.shape)
         calls.append(len(images))
         logits, codes = _per_sample(images, lidar2img)
         return {"cls_logits": logits, "box_codes": codes}
@@ -34,7 +36,7 @@ def _fake(batch: int, calls: list[int]):
     return GraphRunner(run, shapes)
 
 
-@pytest.mark.parametrize(("graph_batch", "batch"), [(1, 3), (2, 1), (2, 3), (2, 4), (3, 7)])
+@pytest.mark.parametrize(("graph_batch", "batch"), [(1, 3), (2, 1), (2, 3), (2, 4), (3, 7), (None, 3)])
 def test_batches_are_chunked_padded_and_trimmed(monkeypatch, graph_batch, batch):
     calls: list[int] = []
     monkeypatch.setattr(runtime, "load_runtime", lambda path, name, threads=None: _fake(graph_batch, calls))
@@ -47,7 +49,10 @@ def test_batches_are_chunked_padded_and_trimmed(monkeypatch, graph_batch, batch)
     logits, codes = _per_sample(images.numpy(), lidar2img.numpy())
     np.testing.assert_array_equal(out["cls_logits"].numpy(), logits)
     np.testing.assert_array_equal(out["box_code"].numpy(), codes)
-    assert calls == [graph_batch] * -(-batch // graph_batch)  # ceil(batch / graph batch) calls, all full
+    if graph_batch is None:  # a symbolic batch: one call with the batch as given
+        assert calls == [batch]
+    else:  # ceil(batch / graph batch) calls, all full
+        assert calls == [graph_batch] * -(-batch // graph_batch)
 
 
 def test_wrong_cameras_or_image_size_name_the_graph_shape(monkeypatch):
@@ -57,5 +62,7 @@ def test_wrong_cameras_or_image_size_name_the_graph_shape(monkeypatch):
         model(torch.zeros(1, CAMS, 3, H, 2 * W), torch.zeros(1, CAMS, 4, 4))
     with pytest.raises(ValueError, match=r"takes lidar2img \(B, 2, 4, 4\).*got \(1, 3, 4, 4\)"):
         model(torch.zeros(1, CAMS, 3, H, W), torch.zeros(1, 3, 4, 4))
+    with pytest.raises(ValueError, match="with B >= 1"):
+        model(torch.zeros(0, CAMS, 3, H, W), torch.zeros(0, CAMS, 4, 4))
     with pytest.raises(ValueError, match="expected the same batch, got 2 and 1"):
         model(torch.zeros(2, CAMS, 3, H, W), torch.zeros(1, CAMS, 4, 4))

@@ -66,12 +66,11 @@ def _openvino(path: str, threads: int | None) -> GraphRunner:
         result = compiled(dict(zip(INPUT_NAMES, (images, lidar2img), strict=True)))
         return {name: np.asarray(result[compiled.output(name)]) for name in OUTPUT_NAMES}
 
-    shapes = {
-        port.get_any_name(): _shape(
-            [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
-        )
-        for port in compiled.inputs
-    }
+    shapes = {}
+    for port in compiled.inputs:  # a port has several names (OpenVINO may add aliases): the graph's own first
+        names = port.get_names()
+        name = next((n for n in INPUT_NAMES if n in names), port.get_any_name())
+        shapes[name] = _shape([d.get_length() if d.is_static else None for d in port.get_partial_shape()])
     return GraphRunner(run, shapes)
 
 

@@ -136,3 +136,14 @@ def test_runtime_metric_is_the_torch_one(exported, runtime):
     for name, row in expected["per_class"].items():
         for key, value in row.items():
             assert _same(got["per_class"][name][key], value), (name, key, got["per_class"][name][key], value)
+
+
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_runtime_reads_the_graph_batch(exported, runtime):
+    """The batch that predict / evaluate use is the graph's, read from its inputs under their own names."""
+    pytest.importorskip(runtime)
+    from detr3d.export.runtime import RuntimeModel
+
+    model = RuntimeModel(exported[1], runtime)
+    assert model.batch_size == BATCH
+    assert model.input_shapes == {"images": (BATCH, 6, 3, 32, 64), "lidar2img": (BATCH, 6, 4, 4)}

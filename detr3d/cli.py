@@ -346,12 +346,15 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     dataset = _eval_dataset(args, ckpt)
     if args.runtime != "torch":
         if args.onnx is None:
-            raise UsageError(f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export)")
+            raise UsageError(
+                f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export; for aoti the "
+                "MODEL.pt2 of detr3d export --format aoti)"
+            )
         from detr3d.export.runtime import RuntimeModel
 
         model = RuntimeModel(args.onnx, args.runtime, threads=torch.get_num_threads())
     elif args.onnx is not None:
-        raise UsageError("--onnx: give --runtime onnxruntime or openvino too")
+        raise UsageError("--onnx: give --runtime onnxruntime, openvino or aoti too")
     results = predict(model, dataset, frame=args.frame, max_num=args.max_num, progress=True)
     if args.data == "nuscenes":
         write_submission(results, args.output, sample_tokens=dataset.sample_tokens)
@@ -368,8 +371,6 @@ def _checkpoint_image_size(ckpt: dict[str, Any]) -> tuple[int, int]:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from detr3d.export import to_onnx  # the export extra is imported only here
-
     out = check_output_path(args.out, "--out")
     if out.exists() and not args.force:
         raise UsageError(f"--out {str(out)!r}: exists; give --force to replace it")
@@ -380,7 +381,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
             f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}"
         )
     _checked_positive(args, ("max_num",))
-    report = to_onnx(model, out, image_size, opset=args.opset, max_num=args.max_num)
+    if args.format == "aoti":
+        from detr3d.export.aoti import to_aoti
+
+        report = to_aoti(model, out, image_size, max_num=args.max_num)
+    else:
+        from detr3d.export import to_onnx  # the export extra is imported only here
+
+        report = to_onnx(model, out, image_size, opset=args.opset, max_num=args.max_num)
     norm = model.normalization
     print(
         f"wrote {report.summary()}\ninputs: images (1, {model.head.num_cams}, 3, {image_size[0]}, {image_size[1]}) "
@@ -516,14 +524,27 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--runtime",
         default="torch",
-        choices=("torch", "onnxruntime", "openvino"),
-        help="what runs the model: torch (the checkpoint, default) or an exported --onnx graph",
+        choices=("torch", "onnxruntime", "openvino", "aoti"),
+        help="what runs the model: torch (the checkpoint, default) or the exported --onnx file",
     )
-    p.add_argument("--onnx", help="the graph of detr3d export (with --runtime onnxruntime/openvino)")
+    p.add_argument(
+        "--onnx",
+        help="the file of detr3d export: the .onnx graph (--runtime onnxruntime/openvino) or, for --runtime "
+        "aoti, the .pt2 package of --format aoti",
+    )
 
-    p = sub.add_parser("export", help="a checkpoint as an ONNX graph of standard ops (docs/export.md)")
+    p = sub.add_parser(
+        "export",
+        help="a checkpoint as an ONNX graph of standard ops or an AOTInductor package (docs/export.md)",
+    )
     p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo, or a converted one")
-    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--out", required=True, help="the file to write (.onnx, or .pt2 for --format aoti)")
+    p.add_argument(
+        "--format",
+        default="onnx",
+        choices=("onnx", "aoti"),
+        help="onnx (default) or aoti: an AOTInductor .pt2 package for the CPU (compiles for minutes)",
+    )
     p.add_argument(
         "--image-size",
         type=int,

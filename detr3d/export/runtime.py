@@ -1,4 +1,5 @@
-"""An exported graph run by ONNX Runtime or OpenVINO (CPU): `load_runtime` -> a callable on numpy inputs."""
+"""An exported model run by ONNX Runtime or OpenVINO (an ONNX graph) or AOTInductor (a ``.pt2`` package of
+`detr3d.export.to_aoti`), on the CPU: `load_runtime` -> a callable on numpy inputs."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from detr3d.export.onnx import INPUT_NAMES, OUTPUT_NAMES
 
 __all__ = ["RUNTIMES", "RuntimeModel", "load_runtime"]
 
-RUNTIMES = ("onnxruntime", "openvino")
+RUNTIMES = ("onnxruntime", "openvino", "aoti")
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 
@@ -50,11 +51,27 @@ def _openvino(path: str, threads: int | None) -> Runner:
     return run
 
 
-_LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino}
+def _aoti(path: str, threads: int | None) -> Runner:
+    """The package's kernels use torch's intra-op threads (``threads`` sets them, for the whole process)."""
+    from detr3d.export.aoti import load_package
+
+    if threads:
+        torch.set_num_threads(threads)
+    package = load_package(path)
+
+    def run(images: np.ndarray, lidar2img: np.ndarray) -> dict[str, np.ndarray]:
+        outputs = package(torch.from_numpy(images), torch.from_numpy(lidar2img))
+        return {name: t.numpy() for name, t in zip(OUTPUT_NAMES, outputs, strict=True)}
+
+    return run
+
+
+_LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino, "aoti": _aoti}
 
 
 def load_runtime(path: str | os.PathLike, runtime: str = "onnxruntime", threads: int | None = None) -> Runner:
-    """The graph at ``path`` (written by `detr3d.export.to_onnx`) loaded by ``runtime`` on the CPU ->
+    """The graph at ``path`` (written by `detr3d.export.to_onnx`; for ``aoti`` the package written by
+    `detr3d.export.to_aoti`) loaded by ``runtime`` on the CPU ->
     ``run(images, lidar2img)`` returning {output name: array}. A missing runtime package or an op the
     runtime cannot load is one error naming the runtime (and the runtime's own words on the op)."""
     if runtime not in _LOADERS:

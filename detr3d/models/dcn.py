@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ModulatedDeformConv2dPack", "modulated_deform_conv2d", "onnx_translations"]
+__all__ = ["ModulatedDeformConv2dPack", "aten_decompositions", "modulated_deform_conv2d", "onnx_translations"]
 
 
 def _pair(value: int | tuple[int, int], name: str) -> tuple[int, int]:
@@ -227,6 +227,19 @@ def onnx_translations() -> dict[object, object]:
         )
 
     return {torch.ops.detr3d.modulated_deform_conv2d.default: deform_conv}
+
+
+def aten_decompositions() -> dict[object, object]:
+    """{the export op: its eager PyTorch code} for ``ExportedProgram.run_decompositions``: the op traced
+    through as ATen ops, for targets that cannot call a Python custom op at run time (AOTInductor: its
+    package runs without this module, `detr3d.export.aoti`)."""
+
+    def decompose(input, offset, mask, weight, bias, stride, padding, dilation, deform_groups):
+        return _modulated_deform_conv2d(
+            input, offset, mask, weight, bias, tuple(stride), tuple(padding), tuple(dilation), deform_groups
+        )
+
+    return {torch.ops.detr3d.modulated_deform_conv2d.default: decompose}
 
 
 class ModulatedDeformConv2dPack(nn.Module):

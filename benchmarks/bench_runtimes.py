@@ -4,10 +4,13 @@ Each model is built from a shipped config with random weights, exported once wit
 and then run on the same inputs by the three, in rounds (eager, onnxruntime, openvino, eager, ...), all at the
 same thread count. The runtimes are set as their documentation recommends for CPU latency (see
 `detr3d.export.runtime`): onnxruntime with every graph optimisation and intra-op threads = the thread count,
-OpenVINO with the LATENCY performance hint, f32 inference precision and the thread count. Prints, never asserts.
+OpenVINO with the LATENCY performance hint, f32 inference precision and the thread count. With ``--aoti`` the
+model is also compiled by AOTInductor (`detr3d.export.to_aoti`, at the same thread count) and run as a fourth
+column. Prints, never asserts.
 
     python benchmarks/bench_runtimes.py                                  # the demo model, 2 threads
     python benchmarks/bench_runtimes.py --models r101_dcn_half --reps 3  # R101-DCN at 6 x 448x800
+    python benchmarks/bench_runtimes.py --aoti                           # + the AOTInductor package
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import torch
 
 from detr3d.config import load_config
 from detr3d.datasets.rig import camera_rig
-from detr3d.export import load_runtime, to_onnx
+from detr3d.export import load_runtime, to_aoti, to_onnx
 from detr3d.models.detector import build_model
 
 #: name -> (config, image size (H, W) padded to 32)
@@ -47,7 +50,7 @@ def _seconds(run) -> float:
     return time.perf_counter() - start
 
 
-def bench(name: str, threads: int, reps: int) -> None:
+def bench(name: str, threads: int, reps: int, aoti: bool = False) -> None:
     config_name, image_size = MODELS[name]
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -58,9 +61,15 @@ def bench(name: str, threads: int, reps: int) -> None:
         start = time.perf_counter()
         to_onnx(model, path, image_size=image_size)
         print(f"{name}: exported 6 x {image_size[0]}x{image_size[1]} in {time.perf_counter() - start:.0f} s")
+        runtimes = ["onnxruntime", "openvino"]
+        if aoti:
+            start = time.perf_counter()
+            to_aoti(model, path.with_suffix(".pt2"), image_size=image_size)
+            print(f"{name}: compiled by AOTInductor in {time.perf_counter() - start:.0f} s")
+            runtimes.append("aoti")
         runners = {
-            "eager": None,
-            **{rt: load_runtime(path, rt, threads) for rt in ("onnxruntime", "openvino")},
+            rt: load_runtime(path.with_suffix(".pt2") if rt == "aoti" else path, rt, threads)
+            for rt in runtimes
         }
         np_images, np_lidar2img = images.numpy(), lidar2img.numpy()
 
@@ -69,7 +78,7 @@ def bench(name: str, threads: int, reps: int) -> None:
                 model(images, lidar2img, image_size)
 
         calls = {"eager": eager}
-        for rt in ("onnxruntime", "openvino"):
+        for rt in runtimes:
             calls[rt] = lambda run=runners[rt]: run(np_images, np_lidar2img)
         for call in calls.values():  # warm-up (first-call allocations, OpenVINO's and oneDNN's kernel choice)
             call()
@@ -92,10 +101,11 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", choices=sorted(MODELS), default=["demo"])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--aoti", action="store_true", help="also compile and run an AOTInductor package")
     args = parser.parse_args()
     print(f"torch {torch.__version__}; float32; batch 1")
     for name in args.models:
-        bench(name, args.threads, args.reps)
+        bench(name, args.threads, args.reps, args.aoti)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """torch.export of the detector (the custom ops as single nodes, DCNv2 as detr3d::modulated_deform_conv2d):
 the ExportedProgram saves as .pt2, reloads and gives eager's outputs (the demo layout with proposals and the
-R101-DCN layout, shrunk). AOTInductor is not covered (docs/export.md)."""
+R101-DCN layout, shrunk). AOTInductor packages of it: test_aoti.py."""
 
 from __future__ import annotations
 

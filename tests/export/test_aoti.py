@@ -5,7 +5,9 @@ writes eager's submission. DCNv2's export op is compiled as ATen ops (the packag
 Tolerance: 1e-5 of each output's largest magnitude. Inductor fuses and vectorises the float32 arithmetic
 (other summation orders, its own exp / sigmoid), so the package is not bit-identical to eager; measured on the
 demo layout the largest difference is ~1e-6 of scale (boxes 4.5e-6 of 45, class logits 1.3e-5 of 10.6), and
-a wrong kernel or a swapped input is off by far more."""
+a wrong kernel or a swapped input is off by far more. Labels and queries: the same top-K set (near-equal
+scores may swap places). The submission comparison uses the ONNX tests' 1e-4 (scores pass through the host's
+decode and threshold)."""
 
 from __future__ import annotations
 
@@ -102,8 +104,16 @@ def test_demo_package_in_fresh_process_equals_eager(exported_demo, tmp_path, cap
         expected = GraphModule(model, IMAGE, max_num=300)(images, lidar2img)
     got = _run_fresh(package, (images, lidar2img), tmp_path)
     assert len(got) == len(OUTPUT_NAMES)
-    for name, a, b in zip(OUTPUT_NAMES, got, expected, strict=True):
-        _assert_close(name, a, b)
+    got, expected = dict(zip(OUTPUT_NAMES, got, strict=True)), dict(zip(OUTPUT_NAMES, expected, strict=True))
+    for name in ("cls_logits", "box_codes", "scores"):  # scores: descending in both, so equal position-wise
+        _assert_close(name, got[name], expected[name])
+    # the top-K (query, label) pairs: the same set, and each pair's box as eager's (near-equal scores may swap)
+    pairs = list(zip(got["queries"][0].tolist(), got["labels"][0].tolist(), strict=True))
+    eager_pairs = zip(expected["queries"][0].tolist(), expected["labels"][0].tolist(), strict=True)
+    where = {p: i for i, p in enumerate(eager_pairs)}
+    assert set(pairs) == set(where)
+    index = torch.tensor([where[p] for p in pairs])
+    _assert_close("boxes", got["boxes"][0], expected["boxes"][0][index])
     # in-process through load_runtime (numpy in and out), and a shape the package was not compiled for
     run = load_runtime(package, "aoti")
     out = run(images.numpy(), lidar2img.numpy())
@@ -139,8 +149,8 @@ def test_export_aoti_refuses_existing_out_and_predict_runtime_aoti_equals_torch(
         assert len(a[token]) == len(b[token]) > 0
         for da, db in zip(a[token], b[token], strict=True):
             assert da["detection_name"] == db["detection_name"]
-            assert math.isclose(da["detection_score"], db["detection_score"], rel_tol=1e-5, abs_tol=1e-6)
-            np.testing.assert_allclose(da["translation"], db["translation"], rtol=1e-5, atol=1e-4)
+            assert math.isclose(da["detection_score"], db["detection_score"], rel_tol=1e-4, abs_tol=1e-5)
+            np.testing.assert_allclose(da["translation"], db["translation"], rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.slow

@@ -251,11 +251,15 @@ def _add_runtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--runtime",
         default="torch",
-        choices=("torch", "onnxruntime", "openvino"),
-        help="what runs the model: torch (the checkpoint, default) or an exported --onnx graph, in batches "
-        "of the graph's batch size; the checkpoint still gives the dataset settings and normalisation",
+        choices=("torch", "onnxruntime", "openvino", "aoti"),
+        help="what runs the model: torch (the checkpoint, default) or the exported --onnx file, in batches "
+        "of its batch size; the checkpoint still gives the dataset settings and normalisation",
     )
-    p.add_argument("--onnx", help="the graph of detr3d export (with --runtime onnxruntime/openvino)")
+    p.add_argument(
+        "--onnx",
+        help="the file of detr3d export: the .onnx graph (--runtime onnxruntime/openvino) or, for --runtime "
+        "aoti, the .pt2 package of --format aoti",
+    )
 
 
 def _predictor(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
@@ -264,11 +268,14 @@ def _predictor(args: argparse.Namespace) -> tuple[Any, dict[str, Any], int]:
     of the graph's own batch size (the last partial batch is padded inside and the padding dropped)."""
     if args.runtime == "torch":
         if args.onnx is not None:
-            raise UsageError("--onnx: give --runtime onnxruntime or openvino too")
+            raise UsageError("--onnx: give --runtime onnxruntime, openvino or aoti too")
         model, ckpt = _checkpoint_model(args)
         return model, ckpt, 1
     if args.onnx is None:
-        raise UsageError(f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export)")
+        raise UsageError(
+            f"--runtime {args.runtime}: needs --onnx MODEL.onnx (written by detr3d export; for aoti the "
+            "MODEL.pt2 of detr3d export --format aoti)"
+        )
     if args.device != "cpu":
         raise UsageError(f"--device {args.device}: --runtime {args.runtime} runs on the CPU; drop --device")
     from detr3d.export.runtime import RuntimeModel
@@ -398,7 +405,6 @@ def _checkpoint_image_size(ckpt: dict[str, Any]) -> tuple[int, int]:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from detr3d.export import to_onnx  # the export extra is imported only here
     from detr3d.export.onnx import MAX_BATCH
 
     out = check_output_path(args.out, "--out")
@@ -415,9 +421,16 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--image-size: expected H W, positive multiples of 32 (padded images), got {image_size}"
         )
-    report = to_onnx(
-        model, out, image_size, opset=args.opset, batch_size=args.batch_size, max_num=args.max_num
-    )
+    if args.format == "aoti":
+        from detr3d.export.aoti import to_aoti
+
+        report = to_aoti(model, out, image_size, max_num=args.max_num, batch_size=args.batch_size)
+    else:
+        from detr3d.export import to_onnx  # the export extra is imported only here
+
+        report = to_onnx(
+            model, out, image_size, opset=args.opset, batch_size=args.batch_size, max_num=args.max_num
+        )
     norm, b, n = model.normalization, args.batch_size, model.head.num_cams
     print(
         f"wrote {report.summary()}\ninputs: images ({b}, {n}, 3, {image_size[0]}, {image_size[1]}) "
@@ -556,9 +569,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     _add_runtime_args(p)
 
-    p = sub.add_parser("export", help="a checkpoint as an ONNX graph of standard ops (docs/export.md)")
+    p = sub.add_parser(
+        "export",
+        help="a checkpoint as an ONNX graph of standard ops or an AOTInductor package (docs/export.md)",
+    )
     p.add_argument("--checkpoint", required=True, help="a last.pth written by train/demo, or a converted one")
-    p.add_argument("--out", required=True, help="the .onnx file to write")
+    p.add_argument("--out", required=True, help="the file to write (.onnx, or .pt2 for --format aoti)")
+    p.add_argument(
+        "--format",
+        default="onnx",
+        choices=("onnx", "aoti"),
+        help="onnx (default) or aoti: an AOTInductor .pt2 package for the CPU (compiles for minutes)",
+    )
     p.add_argument(
         "--image-size",
         type=int,

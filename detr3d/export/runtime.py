@@ -1,5 +1,6 @@
-"""An exported graph run by ONNX Runtime or OpenVINO (CPU): `load_runtime` -> a callable on numpy inputs,
-and `RuntimeModel`, that callable in the place of the eager model for `detr3d.evaluation.inference`."""
+"""An exported model run by ONNX Runtime or OpenVINO (an ONNX graph) or AOTInductor (a ``.pt2`` package of
+`detr3d.export.to_aoti`), on the CPU: `load_runtime` -> a callable on numpy inputs, and `RuntimeModel`, that
+callable in the place of the eager model for `detr3d.evaluation.inference`."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from detr3d.export.onnx import INPUT_NAMES, OUTPUT_NAMES
 
 __all__ = ["RUNTIMES", "GraphRunner", "RuntimeModel", "load_runtime"]
 
-RUNTIMES = ("onnxruntime", "openvino")
+RUNTIMES = ("onnxruntime", "openvino", "aoti")
 
 Runner = Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
 
@@ -74,13 +75,30 @@ def _openvino(path: str, threads: int | None) -> GraphRunner:
     return GraphRunner(run, shapes)
 
 
-_LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino}
+def _aoti(path: str, threads: int | None) -> GraphRunner:
+    """The package's kernels use torch's intra-op threads (``threads`` sets them, for the whole process)."""
+    from detr3d.export.aoti import load_package
+
+    if threads:
+        torch.set_num_threads(threads)
+    package = load_package(path)
+
+    def run(images: np.ndarray, lidar2img: np.ndarray) -> dict[str, np.ndarray]:
+        outputs = package(torch.from_numpy(images), torch.from_numpy(lidar2img))
+        return {name: t.numpy() for name, t in zip(OUTPUT_NAMES, outputs, strict=True)}
+
+    specs = package.input_specs
+    shapes = {name: spec[1] for name, spec in zip(INPUT_NAMES, specs, strict=True)} if specs else {}
+    return GraphRunner(run, shapes)
+
+
+_LOADERS = {"onnxruntime": _onnxruntime, "openvino": _openvino, "aoti": _aoti}
 
 
 def load_runtime(path: str | os.PathLike, runtime: str = "onnxruntime", threads: int | None = None) -> Runner:
-    """The graph at ``path`` (written by `detr3d.export.to_onnx`) loaded by ``runtime`` on the CPU ->
-    ``run(images, lidar2img)`` returning {output name: array} (a `GraphRunner`: also the graph's
-    ``input_shapes``). A missing runtime package or an op the
+    """The graph at ``path`` (written by `detr3d.export.to_onnx`; for ``aoti`` the package written by
+    `detr3d.export.to_aoti`) loaded by ``runtime`` on the CPU -> ``run(images, lidar2img)`` returning
+    {output name: array} (a `GraphRunner`: also the graph's ``input_shapes``). A missing runtime package or an op the
     runtime cannot load is one error naming the runtime (and the runtime's own words on the op)."""
     if runtime not in _LOADERS:
         raise ValueError(f"runtime: expected one of {RUNTIMES}, got {runtime!r}")

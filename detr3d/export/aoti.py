@@ -167,7 +167,8 @@ class Package:
                         f"{name}: the package was compiled for a {dtype} {shape} tensor, got {got}"
                     )
         with torch.no_grad():
-            return tuple(self._compiled(*(t.contiguous() for t in inputs)))
+            outputs = self._compiled(*(t.contiguous() for t in inputs))
+        return (outputs,) if isinstance(outputs, Tensor) else tuple(outputs)  # a single output comes bare
 
 
 def load_package(path: str | os.PathLike) -> Package:

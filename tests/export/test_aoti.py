@@ -43,8 +43,9 @@ _FRESH = textwrap.dedent(
     run = torch._inductor.aoti_load_package(package_path)
     with torch.no_grad():
         outputs = run(*inputs)
+    outputs = [outputs] if isinstance(outputs, torch.Tensor) else list(outputs)  # one output: the tensor itself
     assert not any(name == "detr3d" or name.startswith("detr3d.") for name in sys.modules), "detr3d imported"
-    torch.save(list(outputs), outputs_path)
+    torch.save(outputs, outputs_path)
     """
 )
 
@@ -117,9 +118,7 @@ def test_demo_package_in_fresh_process_equals_eager(exported_demo, tmp_path, cap
     # in-process through load_runtime (numpy in and out), and a shape the package was not compiled for
     run = load_runtime(package, "aoti")
     out = run(images.numpy(), lidar2img.numpy())
-    _assert_close(
-        "cls_logits", torch.from_numpy(out["cls_logits"]), expected[OUTPUT_NAMES.index("cls_logits")]
-    )
+    _assert_close("cls_logits", torch.from_numpy(out["cls_logits"]), expected["cls_logits"])
     with pytest.raises(
         ValueError, match=r"images: the package was compiled for a torch.float32 \(1, 6, 3, 64"
     ):

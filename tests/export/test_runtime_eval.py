@@ -110,16 +110,28 @@ def test_runtime_submission_is_the_torch_one(exported, runtime):
     assert list(b) == list(a) and len(a) == SAMPLES  # the same tokens in the same order
     assert sum(len(v) for v in a.values()) > 0
     for token in a:
-        assert [d["detection_name"] for d in b[token]] == [d["detection_name"] for d in a[token]], token
+        assert len(b[token]) == len(a[token]), token
         assert [d["sample_token"] for d in b[token]] == [token] * len(a[token])
-        assert [d["attribute_name"] for d in b[token]] == [d["attribute_name"] for d in a[token]], token
-        scores_a = np.array([d["detection_score"] for d in a[token]])
         scores_b = np.array([d["detection_score"] for d in b[token]])
-        np.testing.assert_allclose(scores_b, scores_a, rtol=0, atol=1e-4)
-        boxes_a = np.stack([_box(d) for d in a[token]])
-        boxes_b = np.stack([_box(d) for d in b[token]])
-        scale = max(1.0, float(np.abs(boxes_a).max()))
-        np.testing.assert_allclose(boxes_b, boxes_a, rtol=0, atol=1e-4 * scale)
+        np.testing.assert_allclose(scores_b, [d["detection_score"] for d in a[token]], rtol=0, atol=1e-4)
+        scale = max(1.0, max(float(np.abs(_box(d)).max()) for d in a[token]))
+        # Each torch box has its own runtime box: same class and attribute, score within 1e-4, box within 1e-4
+        # of the scale. Boxes of near-equal scores may swap places (each runtime sums in its own order).
+        unused = set(range(len(b[token])))
+        for d in a[token]:
+            match = next(
+                (
+                    j
+                    for j in sorted(unused)
+                    if b[token][j]["detection_name"] == d["detection_name"]
+                    and b[token][j]["attribute_name"] == d["attribute_name"]
+                    and abs(scores_b[j] - d["detection_score"]) <= 1e-4
+                    and np.abs(_box(b[token][j]) - _box(d)).max() <= 1e-4 * scale
+                ),
+                None,
+            )
+            assert match is not None, (token, d)
+            unused.remove(match)
 
 
 @pytest.mark.parametrize("runtime", RUNTIMES)

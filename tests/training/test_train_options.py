@@ -191,6 +191,6 @@ def test_resume_after_the_process_is_killed(tmp_path):
     for r in after:  # the schedule continues: the lr of step s is the schedule's, not a restarted one
         assert r["lr"] == pytest.approx(cfg.lr * lr_at(r["step"] - 1, cfg), rel=1e-9)
     final = torch.load(out / "last.pth", weights_only=True)
-    assert final["step"] == steps and final["samples_seen"] == steps
+    assert final["step"] == steps and final["samples_seen"] == steps * cfg.batch_size
     optimizer_steps = {float(s["step"]) for s in final["optimizer"]["state"].values()}
     assert optimizer_steps == {float(steps)}  # Adam's step counts continue from the checkpoint's

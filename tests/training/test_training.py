@@ -26,7 +26,9 @@ from detr3d.training.loop import train
 from detr3d.training.optim import build_optimizer, build_scheduler, lr_at
 from detr3d.training.step import NonFiniteLossError
 
-TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32)
+# Dropout on (the demo has none): a resume must then also restore the RNG stream for the steps to continue
+# as in a straight run, and the moments' noise tolerances below were measured so.
+TINY = demo_model(num_queries=20, num_layers=2, embed_dims=32, dropout=0.1)
 SCALE = 0.04  # 64 x 36 images, padded to 64 x 64
 
 
